@@ -1,0 +1,595 @@
+//! Scenario files (`docs/scenario.md`): plain serde data, then [`Scenario::validate`].
+//!
+//! Parsing rejects unknown fields and wrong types with the JSON path of the field;
+//! validation rejects values that parse but make no physical or logical sense, again
+//! naming the field. Nothing here panics on any input.
+
+use serde::de::{self, Deserializer, MapAccess, SeqAccess, Visitor};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// The largest robot a scenario may describe. Keeps memory and step cost bounded for
+/// untrusted input; the dynamics themselves have no such limit.
+pub const MAX_LINKS: usize = 4096;
+/// The largest number of effectors a scenario may describe.
+pub const MAX_EFFECTORS: usize = 4096;
+/// The fastest simulation tick a scenario may ask for.
+pub const MAX_STEP_HZ: u32 = 100_000;
+
+/// A whole scenario file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    #[serde(default = "default_name")]
+    pub name: String,
+    pub links: LinksSpec,
+    pub fluid: FluidSpec,
+    #[serde(default)]
+    pub effectors: Vec<EffectorSpec>,
+    pub initial: InitialSpec,
+    #[serde(default)]
+    pub control: ControlSpec,
+    #[serde(default)]
+    pub rates: RatesSpec,
+    /// Seconds of simulated time for a batch run.
+    #[serde(default = "default_duration")]
+    pub duration: f64,
+}
+
+fn default_name() -> String {
+    "scenario".to_owned()
+}
+fn default_duration() -> f64 {
+    60.0
+}
+
+/// Either the uniform shorthand or one object per link (index 0 = link 1 = tail).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum LinksSpec {
+    Uniform(UniformLinks),
+    PerLink(Vec<LinkSpec>),
+}
+
+/// `{"count", "length", "mass", "semi_axes"}`: n identical links.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UniformLinks {
+    pub count: usize,
+    /// Full link length 2 l_i [m].
+    pub length: f64,
+    /// [kg]
+    pub mass: f64,
+    /// Semi-axes [a, b] of the elliptic section [m].
+    pub semi_axes: [f64; 2],
+}
+
+/// One link of the per-link form.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LinkSpec {
+    /// Full link length 2 l_i [m].
+    pub length: f64,
+    /// [kg]
+    pub mass: f64,
+    /// Semi-axes [a, b] of the elliptic section [m].
+    pub semi_axes: [f64; 2],
+    /// Moment of inertia about the link centre [kg m^2]; default m l^2 / 3.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub inertia: Option<f64>,
+    /// Overrides of the computed hydrodynamic coefficients of this link.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hydro: Option<HydroOverride>,
+}
+
+/// Per-link hydrodynamic coefficients that replace the computed ones; absent = computed.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HydroOverride {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ct: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cn: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mu: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lambda1: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lambda2: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lambda3: Option<f64>,
+}
+
+impl<'de> Deserialize<'de> for LinksSpec {
+    // Hand-written instead of `#[serde(untagged)]` so that an error inside either form
+    // keeps its field path and message instead of "did not match any variant".
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct LinksVisitor;
+        impl<'de> Visitor<'de> for LinksVisitor {
+            type Value = LinksSpec;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("an object {count, length, mass, semi_axes} or an array of per-link objects")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, map: A) -> Result<LinksSpec, A::Error> {
+                UniformLinks::deserialize(de::value::MapAccessDeserializer::new(map)).map(LinksSpec::Uniform)
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, seq: A) -> Result<LinksSpec, A::Error> {
+                Vec::<LinkSpec>::deserialize(de::value::SeqAccessDeserializer::new(seq)).map(LinksSpec::PerLink)
+            }
+        }
+        deserializer.deserialize_any(LinksVisitor)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FluidSpec {
+    /// rho [kg/m^3]
+    pub density: f64,
+    pub cf: f64,
+    pub cd: f64,
+    pub ca: f64,
+    pub cm: f64,
+    /// Constant ocean current [V_x, V_y] in the global frame [m/s].
+    #[serde(default)]
+    pub current: [f64; 2],
+    /// [c_t_lin, c_n_lin] for the linear drag of eq. (9), the same for every link.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linear_drag: Option<[f64; 2]>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EffectorSpec {
+    /// Link number 1..n (1 = tail).
+    pub link: usize,
+    /// Force direction in the link frame [rad]; 0 = along the link x axis.
+    pub angle: f64,
+    /// Symmetric saturation [N] applied after the allocation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_force: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InitialSpec {
+    /// p_CM(0) [m].
+    pub position: [f64; 2],
+    /// All link angles equal to this [rad] (a straight body).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading: Option<f64>,
+    /// psi_1..psi_n [rad], instead of `heading`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub link_angles: Option<Vec<f64>>,
+    /// CM velocity [m/s].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub velocity: Option<[f64; 2]>,
+    /// psi_dot_1..psi_dot_n [rad/s].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub link_rates: Option<Vec<f64>>,
+}
+
+/// The server-side control stack; every part optional.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControlSpec {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guidance: Option<GuidanceSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cm_pd: Option<CmPdSpec>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub allocation: Option<AllocationSpec>,
+    /// k_psi of eq. (33).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joint_heading_gain: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joint_servo: Option<ServoSpec>,
+    /// Constant scalar effector forces f_1..f_r [N] (open loop).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub effector_forces: Option<Vec<f64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gait: Option<GaitSpec>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GuidanceSpec {
+    pub path: PathSpec,
+    /// Delta of eq. (29) [m].
+    pub lookahead: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "snake_case")]
+pub enum PathSpec {
+    Line(LineSpec),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LineSpec {
+    /// A point of the line [m].
+    pub through: [f64; 2],
+    /// Path direction gamma [rad].
+    pub angle: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CmPdSpec {
+    pub kp: f64,
+    pub kd: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AllocationSpec {
+    /// Diagonal of W in eq. (31); default all ones.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<Vec<f64>>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServoSpec {
+    pub kp: f64,
+    pub kd: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GaitSpec {
+    /// alpha [rad]
+    pub amplitude: f64,
+    pub frequency_hz: f64,
+    /// delta [rad]
+    pub phase_offset: f64,
+    /// phi_0 [rad]
+    #[serde(default)]
+    pub offset: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RatesSpec {
+    /// The fixed simulation and control tick [Hz].
+    #[serde(default = "default_step_hz")]
+    pub step_hz: u32,
+    /// State publication rate [Hz].
+    #[serde(default = "default_publish_hz")]
+    pub publish_hz: f64,
+}
+
+fn default_step_hz() -> u32 {
+    100
+}
+fn default_publish_hz() -> f64 {
+    50.0
+}
+
+impl Default for RatesSpec {
+    fn default() -> Self {
+        Self { step_hz: default_step_hz(), publish_hz: default_publish_hz() }
+    }
+}
+
+/// What is wrong with a scenario, always naming the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScenarioError {
+    /// The JSON does not parse into the scenario types.
+    #[error("{field}: {reason}")]
+    Parse { field: String, reason: String },
+    /// The JSON parses but a value is not acceptable.
+    #[error("{field}: {reason}")]
+    Invalid { field: String, reason: String },
+}
+
+impl ScenarioError {
+    pub fn field(&self) -> &str {
+        match self {
+            Self::Parse { field, .. } | Self::Invalid { field, .. } => field,
+        }
+    }
+    pub fn reason(&self) -> &str {
+        match self {
+            Self::Parse { reason, .. } | Self::Invalid { reason, .. } => reason,
+        }
+    }
+    fn invalid(field: impl Into<String>, reason: impl Into<String>) -> Self {
+        Self::Invalid { field: field.into(), reason: reason.into() }
+    }
+}
+
+impl Scenario {
+    /// Parse and validate a scenario from JSON text.
+    pub fn from_json(text: &str) -> Result<Self, ScenarioError> {
+        let de = &mut serde_json::Deserializer::from_str(text);
+        let scenario: Scenario = serde_path_to_error::deserialize(de).map_err(|err| {
+            let path = err.path().to_string();
+            let inner = err.into_inner();
+            // serde_json appends " at line L column C"; the path already locates it,
+            // but the position helps with syntax errors, so keep it there.
+            let field = if path == "." { "(document)".to_owned() } else { path };
+            ScenarioError::Parse { field, reason: inner.to_string() }
+        })?;
+        scenario.validate()?;
+        Ok(scenario)
+    }
+
+    /// Serialize back to pretty JSON (for metadata and `info` queries).
+    pub fn to_json(&self) -> String {
+        // Serialization of plain data with string keys cannot fail.
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Number of links n.
+    pub fn link_count(&self) -> usize {
+        match &self.links {
+            LinksSpec::Uniform(u) => u.count,
+            LinksSpec::PerLink(v) => v.len(),
+        }
+    }
+
+    /// Check every value; the first problem found is returned.
+    pub fn validate(&self) -> Result<(), ScenarioError> {
+        let n = self.validate_links()?;
+        self.validate_fluid()?;
+        let r = self.effectors.len();
+        if r > MAX_EFFECTORS {
+            return Err(ScenarioError::invalid(
+                "effectors",
+                format!("{r} effectors exceed the limit of {MAX_EFFECTORS}"),
+            ));
+        }
+        for (i, e) in self.effectors.iter().enumerate() {
+            let f = |name: &str| format!("effectors[{i}].{name}");
+            if e.link < 1 || e.link > n {
+                return Err(ScenarioError::invalid(
+                    f("link"),
+                    format!("link {} is out of range 1..={n} (links are numbered from the tail)", e.link),
+                ));
+            }
+            finite(&f("angle"), e.angle)?;
+            if let Some(m) = e.max_force {
+                positive(&f("max_force"), m)?;
+            }
+        }
+        self.validate_initial(n)?;
+        self.validate_control(n, r)?;
+        let rates = &self.rates;
+        if rates.step_hz == 0 || rates.step_hz > MAX_STEP_HZ {
+            return Err(ScenarioError::invalid(
+                "rates.step_hz",
+                format!("{} is outside 1..={MAX_STEP_HZ}", rates.step_hz),
+            ));
+        }
+        positive("rates.publish_hz", rates.publish_hz)?;
+        if rates.publish_hz > f64::from(rates.step_hz) {
+            return Err(ScenarioError::invalid(
+                "rates.publish_hz",
+                format!("{} Hz is faster than step_hz {} Hz", rates.publish_hz, rates.step_hz),
+            ));
+        }
+        positive("duration", self.duration)?;
+        if self.duration * f64::from(rates.step_hz) > 1e12 {
+            return Err(ScenarioError::invalid("duration", "more than 1e12 steps"));
+        }
+        Ok(())
+    }
+
+    fn validate_links(&self) -> Result<usize, ScenarioError> {
+        let n = self.link_count();
+        let field = match &self.links {
+            LinksSpec::Uniform(_) => "links.count",
+            LinksSpec::PerLink(_) => "links",
+        };
+        if n < 2 {
+            return Err(ScenarioError::invalid(field, format!("{n} links: a USM has at least 2")));
+        }
+        if n > MAX_LINKS {
+            return Err(ScenarioError::invalid(field, format!("{n} links exceed the limit of {MAX_LINKS}")));
+        }
+        match &self.links {
+            LinksSpec::Uniform(u) => {
+                positive("links.length", u.length)?;
+                positive("links.mass", u.mass)?;
+                positive("links.semi_axes[0]", u.semi_axes[0])?;
+                positive("links.semi_axes[1]", u.semi_axes[1])?;
+            }
+            LinksSpec::PerLink(v) => {
+                for (i, l) in v.iter().enumerate() {
+                    let f = |name: &str| format!("links[{i}].{name}");
+                    positive(&f("length"), l.length)?;
+                    positive(&f("mass"), l.mass)?;
+                    positive(&f("semi_axes[0]"), l.semi_axes[0])?;
+                    positive(&f("semi_axes[1]"), l.semi_axes[1])?;
+                    if let Some(j) = l.inertia {
+                        positive(&f("inertia"), j)?;
+                    }
+                    if let Some(h) = &l.hydro {
+                        for (name, value) in [
+                            ("ct", h.ct),
+                            ("cn", h.cn),
+                            ("mu", h.mu),
+                            ("lambda1", h.lambda1),
+                            ("lambda2", h.lambda2),
+                            ("lambda3", h.lambda3),
+                        ] {
+                            if let Some(x) = value {
+                                non_negative(&f(&format!("hydro.{name}")), x)?;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(n)
+    }
+
+    fn validate_fluid(&self) -> Result<(), ScenarioError> {
+        let fl = &self.fluid;
+        positive("fluid.density", fl.density)?;
+        non_negative("fluid.cf", fl.cf)?;
+        non_negative("fluid.cd", fl.cd)?;
+        non_negative("fluid.ca", fl.ca)?;
+        non_negative("fluid.cm", fl.cm)?;
+        finite("fluid.current[0]", fl.current[0])?;
+        finite("fluid.current[1]", fl.current[1])?;
+        if let Some([t, nn]) = fl.linear_drag {
+            non_negative("fluid.linear_drag[0]", t)?;
+            non_negative("fluid.linear_drag[1]", nn)?;
+        }
+        Ok(())
+    }
+
+    fn validate_initial(&self, n: usize) -> Result<(), ScenarioError> {
+        let ini = &self.initial;
+        finite("initial.position[0]", ini.position[0])?;
+        finite("initial.position[1]", ini.position[1])?;
+        match (&ini.heading, &ini.link_angles) {
+            (Some(_), Some(_)) => {
+                return Err(ScenarioError::invalid(
+                    "initial.link_angles",
+                    "give either heading or link_angles, not both",
+                ))
+            }
+            (None, None) => {
+                return Err(ScenarioError::invalid("initial.heading", "missing: give heading or link_angles"))
+            }
+            (Some(h), None) => finite("initial.heading", *h)?,
+            (None, Some(a)) => vector("initial.link_angles", a, n, "links")?,
+        }
+        if let Some(v) = ini.velocity {
+            finite("initial.velocity[0]", v[0])?;
+            finite("initial.velocity[1]", v[1])?;
+        }
+        if let Some(r) = &ini.link_rates {
+            vector("initial.link_rates", r, n, "links")?;
+        }
+        Ok(())
+    }
+
+    fn validate_control(&self, _n: usize, r: usize) -> Result<(), ScenarioError> {
+        let c = &self.control;
+        if let Some(g) = &c.guidance {
+            positive("control.guidance.lookahead", g.lookahead)?;
+            match &g.path {
+                PathSpec::Line(l) => {
+                    finite("control.guidance.path.line.through[0]", l.through[0])?;
+                    finite("control.guidance.path.line.through[1]", l.through[1])?;
+                    finite("control.guidance.path.line.angle", l.angle)?;
+                }
+            }
+        }
+        if let Some(pd) = &c.cm_pd {
+            non_negative("control.cm_pd.kp", pd.kp)?;
+            non_negative("control.cm_pd.kd", pd.kd)?;
+            if c.guidance.is_none() {
+                return Err(ScenarioError::invalid("control.cm_pd", "needs a guidance block for its reference"));
+            }
+            if c.allocation.is_none() {
+                return Err(ScenarioError::invalid(
+                    "control.cm_pd",
+                    "needs an allocation block to turn its wrench into effector forces",
+                ));
+            }
+        }
+        if let Some(a) = &c.allocation {
+            if c.cm_pd.is_none() {
+                return Err(ScenarioError::invalid(
+                    "control.allocation",
+                    "needs a cm_pd block for the wrench to allocate",
+                ));
+            }
+            if r < 3 {
+                return Err(ScenarioError::invalid(
+                    "control.allocation",
+                    format!("{r} effectors cannot produce the 3-DOF wrench (x, y, yaw): at least 3 are needed"),
+                ));
+            }
+            if let Some(w) = &a.weights {
+                vector("control.allocation.weights", w, r, "effectors")?;
+                for (i, x) in w.iter().enumerate() {
+                    positive(&format!("control.allocation.weights[{i}]"), *x)?;
+                }
+            }
+        }
+        if let Some(k) = c.joint_heading_gain {
+            finite("control.joint_heading_gain", k)?;
+            if k != 0.0 && c.guidance.is_none() {
+                return Err(ScenarioError::invalid(
+                    "control.joint_heading_gain",
+                    "needs a guidance block for the heading reference",
+                ));
+            }
+            if c.gait.is_some() && k != 0.0 {
+                return Err(ScenarioError::invalid(
+                    "control.joint_heading_gain",
+                    "cannot be combined with gait: both set the joint references",
+                ));
+            }
+        }
+        if let Some(s) = &c.joint_servo {
+            non_negative("control.joint_servo.kp", s.kp)?;
+            non_negative("control.joint_servo.kd", s.kd)?;
+        }
+        if let Some(f) = &c.effector_forces {
+            vector("control.effector_forces", f, r, "effectors")?;
+            if c.allocation.is_some() {
+                return Err(ScenarioError::invalid(
+                    "control.effector_forces",
+                    "cannot be combined with allocation: both set the effector forces",
+                ));
+            }
+        }
+        if let Some(g) = &c.gait {
+            finite("control.gait.amplitude", g.amplitude)?;
+            non_negative("control.gait.frequency_hz", g.frequency_hz)?;
+            finite("control.gait.phase_offset", g.phase_offset)?;
+            finite("control.gait.offset", g.offset)?;
+            if c.joint_servo.is_none() {
+                return Err(ScenarioError::invalid("control.gait", "needs a joint_servo block to track the gait"));
+            }
+        }
+        Ok(())
+    }
+}
+
+fn finite(field: &str, x: f64) -> Result<(), ScenarioError> {
+    if x.is_finite() {
+        Ok(())
+    } else {
+        Err(ScenarioError::invalid(field, format!("{x} is not a finite number")))
+    }
+}
+
+fn positive(field: &str, x: f64) -> Result<(), ScenarioError> {
+    finite(field, x)?;
+    if x > 0.0 {
+        Ok(())
+    } else {
+        Err(ScenarioError::invalid(field, format!("{x} must be > 0")))
+    }
+}
+
+fn non_negative(field: &str, x: f64) -> Result<(), ScenarioError> {
+    finite(field, x)?;
+    if x >= 0.0 {
+        Ok(())
+    } else {
+        Err(ScenarioError::invalid(field, format!("{x} must be >= 0")))
+    }
+}
+
+fn vector(field: &str, v: &[f64], len: usize, what: &str) -> Result<(), ScenarioError> {
+    if v.len() != len {
+        return Err(ScenarioError::invalid(
+            field,
+            format!("has {} values, expected {len} (one per {})", v.len(), what.trim_end_matches('s')),
+        ));
+    }
+    for (i, x) in v.iter().enumerate() {
+        finite(&format!("{field}[{i}]"), *x)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,250 @@
+//! One simulation: the model (shared, const), the state (the only thing a step mutates),
+//! the controller and the scratch workspace. A step is
+//! guidance -> control law -> allocation -> joint reference (held) -> integration.
+
+use std::sync::Arc;
+
+use crate::control::{Actuation, ControlOutput, Controller, JointDrive};
+use crate::integrator::Integrator;
+use crate::model::Model;
+use crate::scenario::{Scenario, ScenarioError};
+
+/// Integrator substeps per control step. Two ROS34PW2 substeps of 5 ms at 100 Hz keep the
+/// integration error far below 1e-6 m on the paper cases (see the tests and BENCHMARKS.md).
+pub const DEFAULT_SUBSTEPS: u32 = 2;
+
+/// The dynamic state of the robot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct State {
+    /// Steps taken; simulated time = step / step_hz.
+    pub step: u64,
+    /// psi_1..psi_n [rad] (tail first).
+    pub psi: Vec<f64>,
+    /// p_CM [m].
+    pub p_cm: [f64; 2],
+    /// psi_dot [rad/s].
+    pub psi_dot: Vec<f64>,
+    /// p_CM_dot [m/s].
+    pub p_cm_dot: [f64; 2],
+}
+
+impl State {
+    /// The initial state of a validated scenario.
+    pub fn initial(s: &Scenario) -> Self {
+        let n = s.link_count();
+        let ini = &s.initial;
+        let psi = match (&ini.link_angles, ini.heading) {
+            (Some(a), _) => a.clone(),
+            (None, Some(h)) => vec![h; n],
+            (None, None) => vec![0.0; n],
+        };
+        Self {
+            step: 0,
+            psi,
+            p_cm: ini.position,
+            psi_dot: ini.link_rates.clone().unwrap_or_else(|| vec![0.0; n]),
+            p_cm_dot: ini.velocity.unwrap_or([0.0; 2]),
+        }
+    }
+
+    /// Joint angles q = D psi.
+    pub fn joint_angles(&self) -> impl Iterator<Item = f64> + '_ {
+        self.psi.windows(2).map(|w| w[0] - w[1])
+    }
+
+    fn is_finite(&self) -> bool {
+        self.psi.iter().chain(&self.psi_dot).chain(&self.p_cm).chain(&self.p_cm_dot).all(|x| x.is_finite())
+    }
+}
+
+/// Why a step failed. The state is left as it was before the step.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum StepError {
+    #[error("step {step}: the state diverged (non-finite values)")]
+    Diverged { step: u64 },
+    #[error("step {step}: {source}")]
+    Singular { step: u64, source: crate::dynamics::SingularChain },
+    #[error("actuation has {got} effector forces, the model has {expected} effectors")]
+    EffectorCount { got: usize, expected: usize },
+    #[error("actuation has {got} joint values, the model has {expected} joints")]
+    JointCount { got: usize, expected: usize },
+    #[error("actuation value {what} is not finite")]
+    NonFinite { what: &'static str },
+}
+
+/// A running simulation.
+#[derive(Debug, Clone)]
+pub struct Simulation {
+    model: Arc<Model>,
+    controller: Controller,
+    step_hz: u32,
+    substeps: u32,
+    state: State,
+    integrator: Integrator,
+    control: ControlOutput,
+    t_matrix: Vec<f64>,
+    y: Vec<f64>,
+}
+
+impl Simulation {
+    /// Build from a scenario (validated again here, so any `Scenario` value is safe).
+    pub fn new(scenario: &Scenario) -> Result<Self, ScenarioError> {
+        scenario.validate()?;
+        let model = Arc::new(Model::from_scenario(scenario));
+        let controller = Controller::from_scenario(scenario);
+        Ok(Self::from_parts(model, controller, scenario.rates.step_hz, State::initial(scenario)))
+    }
+
+    /// Build from parts; the state must match the model's link count.
+    pub fn from_parts(model: Arc<Model>, controller: Controller, step_hz: u32, state: State) -> Self {
+        let integrator = Integrator::new(&model);
+        let n = model.link_count();
+        let mut sim = Self {
+            controller,
+            step_hz,
+            substeps: DEFAULT_SUBSTEPS,
+            state,
+            integrator,
+            control: ControlOutput::default(),
+            t_matrix: Vec::new(),
+            y: vec![0.0; 2 * (n + 2)],
+            model,
+        };
+        sim.evaluate_control();
+        sim
+    }
+
+    pub fn model(&self) -> &Arc<Model> {
+        &self.model
+    }
+    pub fn controller(&self) -> &Controller {
+        &self.controller
+    }
+    pub fn state(&self) -> &State {
+        &self.state
+    }
+    pub fn step_hz(&self) -> u32 {
+        self.step_hz
+    }
+    /// Simulated time of the current state [s].
+    pub fn time_s(&self) -> f64 {
+        self.state.step as f64 / f64::from(self.step_hz)
+    }
+    /// The control stack's output for the current state (what the next `step` applies).
+    pub fn control(&self) -> &ControlOutput {
+        &self.control
+    }
+    /// Right-hand-side evaluations so far.
+    pub fn rhs_evaluations(&self) -> u64 {
+        self.integrator.rhs_evaluations
+    }
+    /// Integrator substeps per step.
+    pub fn substeps(&self) -> u32 {
+        self.substeps
+    }
+    /// Change the integrator substeps per step (at least 1).
+    pub fn set_substeps(&mut self, substeps: u32) {
+        self.substeps = substeps.max(1);
+    }
+
+    /// Replace the state (reset); the control output is re-evaluated for it.
+    pub fn set_state(&mut self, state: State) {
+        self.state = state;
+        self.evaluate_control();
+    }
+
+    /// Run the server-side stack on the current state; the result is held by `step`.
+    pub fn evaluate_control(&mut self) -> &ControlOutput {
+        let s = &self.state;
+        let frames = &mut self.integrator.dynamics().frames;
+        frames.update(&self.model, &s.psi, s.p_cm, &s.psi_dot, s.p_cm_dot);
+        self.controller.evaluate(
+            &self.model,
+            &s.psi,
+            s.p_cm,
+            s.p_cm_dot,
+            frames,
+            &mut self.t_matrix,
+            &mut self.control,
+        );
+        &self.control
+    }
+
+    /// One step with the server-side stack: apply the held control output, integrate over
+    /// 1 / step_hz, then evaluate the stack on the new state.
+    pub fn step(&mut self) -> Result<(), StepError> {
+        let actuation = std::mem::take(&mut self.control.actuation);
+        let result = self.integrate(&actuation);
+        self.control.actuation = actuation;
+        result?;
+        self.evaluate_control();
+        Ok(())
+    }
+
+    /// One step with an externally given actuation (direct mode), held over the step.
+    pub fn step_with(&mut self, actuation: &Actuation) -> Result<(), StepError> {
+        self.check_actuation(actuation)?;
+        self.integrate(actuation)?;
+        self.evaluate_control();
+        Ok(())
+    }
+
+    /// Reject an actuation that does not fit the model.
+    pub fn check_actuation(&self, a: &Actuation) -> Result<(), StepError> {
+        let r = self.model.effector_count();
+        let nj = self.model.joint_count();
+        if a.effector_forces_n.len() != r {
+            return Err(StepError::EffectorCount { got: a.effector_forces_n.len(), expected: r });
+        }
+        if a.effector_forces_n.iter().any(|f| !f.is_finite()) {
+            return Err(StepError::NonFinite { what: "effector force" });
+        }
+        let joint_values: Option<&[f64]> = match &a.joints {
+            JointDrive::Torque(u) => Some(u),
+            JointDrive::Servo { q_ref, .. } => Some(q_ref),
+            JointDrive::Free | JointDrive::Gait { .. } => None,
+        };
+        if let Some(v) = joint_values {
+            if v.len() != nj {
+                return Err(StepError::JointCount { got: v.len(), expected: nj });
+            }
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(StepError::NonFinite { what: "joint value" });
+            }
+        }
+        Ok(())
+    }
+
+    fn integrate(&mut self, actuation: &Actuation) -> Result<(), StepError> {
+        let n = self.model.link_count();
+        let step = self.state.step;
+        let s = &self.state;
+        self.y[..n].copy_from_slice(&s.psi);
+        self.y[n..n + 2].copy_from_slice(&s.p_cm);
+        self.y[n + 2..2 * n + 2].copy_from_slice(&s.psi_dot);
+        self.y[2 * n + 2..].copy_from_slice(&s.p_cm_dot);
+        let t0 = self.time_s();
+        let h = 1.0 / (f64::from(self.step_hz) * f64::from(self.substeps));
+        self.integrator
+            .advance(&self.model, &mut self.y, t0, h, self.substeps, &actuation.effector_forces_n, &actuation.joints)
+            .map_err(|source| StepError::Singular { step, source })?;
+        if self.y.iter().any(|x| !x.is_finite()) {
+            return Err(StepError::Diverged { step });
+        }
+        let s = &mut self.state;
+        s.psi.copy_from_slice(&self.y[..n]);
+        s.p_cm.copy_from_slice(&self.y[n..n + 2]);
+        s.psi_dot.copy_from_slice(&self.y[n + 2..2 * n + 2]);
+        s.p_cm_dot.copy_from_slice(&self.y[2 * n + 2..]);
+        s.step += 1;
+        debug_assert!(s.is_finite());
+        Ok(())
+    }
+
+    /// The joint torques u at the current state for the held actuation (the CSV's u).
+    pub fn joint_torques(&self, actuation: &Actuation) -> Vec<f64> {
+        let mut u = vec![0.0; self.model.joint_count()];
+        actuation.joints.torques(self.time_s(), &self.state.psi, &self.state.psi_dot, &mut u);
+        u
+    }
+}
