@@ -19,6 +19,8 @@ pub struct Summary {
     /// The first time |e| fell below 0.1 m.
     pub first_below_s: Option<f64>,
     pub final_heading_error_rad: f64,
+    /// The time after which |psi_ref - psi_n| stays below 0.05 rad (None: never).
+    pub heading_settle_time_s: Option<f64>,
     /// max |f_k| over the run, per effector [N].
     pub max_force_n: Vec<f64>,
     /// Integral of f_k^2 over the first 20 s, per effector [N^2 s].
@@ -39,7 +41,12 @@ impl std::fmt::Display for Summary {
         writeln!(f, "scenario            {} ({} links, {} effectors)", self.name, self.links, self.effectors)?;
         writeln!(f, "simulated           {:.2} s in {} steps", self.sim_time_s, self.steps)?;
         writeln!(f, "final cross-track   {:+.6} m", self.final_cross_track_m)?;
-        writeln!(f, "final heading error {:+.6} rad", self.final_heading_error_rad)?;
+        writeln!(
+            f,
+            "final heading error {:+.6} rad (|error| < 0.05 rad for good from {})",
+            self.final_heading_error_rad,
+            fmt_opt(self.heading_settle_time_s)
+        )?;
         writeln!(
             f,
             "|e| < 0.1 m         first at {}, for good from {}",
@@ -133,6 +140,7 @@ pub fn run(
     let mut effort = vec![0.0f64; r];
     let mut settle: Option<f64> = Some(0.0);
     let mut first_below: Option<f64> = None;
+    let mut heading_settle: Option<f64> = Some(0.0);
     let mut line = String::new();
     if let Some(w) = csv.as_deref_mut() {
         writeln!(w, "{}", csv_header(n, r))?;
@@ -154,6 +162,12 @@ pub fn run(
             }
             if e < 0.1 && settle.is_none() {
                 settle = Some(t);
+            }
+            let heading_err = usm_core::wrap_angle(c.guidance.heading_ref_rad - sim.state().psi[n - 1]).abs();
+            if heading_err >= 0.05 {
+                heading_settle = None;
+            } else if heading_settle.is_none() {
+                heading_settle = Some(t);
             }
         }
         if k < steps {
@@ -194,6 +208,7 @@ pub fn run(
         final_cross_track_m: c.guidance.cross_track_m,
         settle_time_s: if has_guidance { settle } else { None },
         first_below_s: first_below,
+        heading_settle_time_s: if has_guidance { heading_settle } else { None },
         final_heading_error_rad: if has_guidance {
             usm_core::wrap_angle(c.guidance.heading_ref_rad - heading)
         } else {
