@@ -1,4 +1,4 @@
-#![allow(clippy::unwrap_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 //! The integrator: accuracy against an independent explicit integrator and against itself
 //! on a much finer step, convergence order, determinism.
 

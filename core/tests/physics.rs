@@ -1,4 +1,4 @@
-#![allow(clippy::unwrap_used, clippy::needless_range_loop)]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 //! Physics truths checked by independent means.
 
 mod common;

@@ -1,4 +1,4 @@
-#![allow(clippy::unwrap_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 //! Scenario parsing and validation: every bad value names its field and the reason.
 
 mod common;

@@ -1,4 +1,4 @@
-#![allow(clippy::unwrap_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 //! The paper's section 4, case by case, and the CSV format of `usmd run`.
 
 use usm_core::Scenario;

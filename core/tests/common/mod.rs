@@ -1,4 +1,4 @@
-#![allow(dead_code, clippy::unwrap_used)]
+#![allow(dead_code, clippy::unwrap_used, clippy::expect_used)]
 //! Test helpers: random non-uniform robots and the scenario files.
 
 use rand::rngs::SmallRng;
