@@ -87,9 +87,11 @@ impl JointDrive {
     }
 }
 
-type M3 = [[f64; 3]; 3];
+/// A D x D block of the joint system: D = 2 (the constraint forces h_j) for the plain
+/// dynamics, D = 3 (h_j and the joint spring torque) for the integrator's stiff solve.
+type Block<const D: usize> = [[f64; D]; D];
 
-/// A joint's constraint rows acting on one of its two links: the 3x3 matrix
+/// A joint's constraint rows acting on one of its two links: the first D rows of
 /// `[[s, 0, w_x], [0, s, w_y], [0, 0, s]]` (rows: constraint x, y, joint angle; columns:
 /// the link's a_x, a_y, psi_ddot). s = +1 for the link at the joint's tail side (link j),
 /// -1 for the head side (link j+1); w = l n of that link (the lever of eq. 20).
@@ -118,74 +120,114 @@ impl InvInertia {
 
 /// R1 Minv R2^T for two constraint-row blocks acting on the same link.
 #[inline]
-fn couple(r1: Rows, mi: &InvInertia, r2: Rows) -> M3 {
+fn couple<const D: usize>(r1: Rows, mi: &InvInertia, r2: Rows) -> Block<D> {
     let (s1, s2, g) = (r1.s, r2.s, mi.g);
     let (w1, w2) = (r1.w, r2.w);
-    [
+    let full = [
         [s1 * s2 * mi.a + g * w1[0] * w2[0], s1 * s2 * mi.b + g * w1[0] * w2[1], g * w1[0] * s2],
         [s1 * s2 * mi.b + g * w1[1] * w2[0], s1 * s2 * mi.c + g * w1[1] * w2[1], g * w1[1] * s2],
         [g * s1 * w2[0], g * s1 * w2[1], g * s1 * s2],
-    ]
+    ];
+    let mut out = [[0.0; D]; D];
+    for i in 0..D {
+        for j in 0..D {
+            out[i][j] = full[i][j];
+        }
+    }
+    out
 }
 
 #[inline]
-fn rows_apply(r: Rows, v: [f64; 3]) -> [f64; 3] {
-    [r.s * v[0] + r.w[0] * v[2], r.s * v[1] + r.w[1] * v[2], r.s * v[2]]
+fn rows_apply<const D: usize>(r: Rows, v: [f64; 3]) -> [f64; D] {
+    let full = [r.s * v[0] + r.w[0] * v[2], r.s * v[1] + r.w[1] * v[2], r.s * v[2]];
+    let mut out = [0.0; D];
+    out.copy_from_slice(&full[..D]);
+    out
 }
 
 #[inline]
-fn rows_transpose_apply(r: Rows, l: [f64; 3]) -> [f64; 3] {
-    [r.s * l[0], r.s * l[1], r.w[0] * l[0] + r.w[1] * l[1] + r.s * l[2]]
+fn rows_transpose_apply<const D: usize>(r: Rows, l: &[f64; D]) -> [f64; 3] {
+    let spring = if D > 2 { r.s * l[2] } else { 0.0 };
+    [r.s * l[0], r.s * l[1], r.w[0] * l[0] + r.w[1] * l[1] + spring]
 }
 
 #[inline]
-fn mat_vec(m: &M3, v: [f64; 3]) -> [f64; 3] {
-    [
-        m[0][0] * v[0] + m[0][1] * v[1] + m[0][2] * v[2],
-        m[1][0] * v[0] + m[1][1] * v[1] + m[1][2] * v[2],
-        m[2][0] * v[0] + m[2][1] * v[1] + m[2][2] * v[2],
-    ]
+fn mat_vec<const D: usize>(m: &Block<D>, v: &[f64; D]) -> [f64; D] {
+    let mut out = [0.0; D];
+    for i in 0..D {
+        for k in 0..D {
+            out[i] += m[i][k] * v[k];
+        }
+    }
+    out
 }
 
 /// a^T b
 #[inline]
-fn mat_t_mul(a: &M3, b: &M3) -> M3 {
-    let mut r = [[0.0; 3]; 3];
-    for (i, row) in r.iter_mut().enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = a[0][i] * b[0][j] + a[1][i] * b[1][j] + a[2][i] * b[2][j];
+fn mat_t_mul<const D: usize>(a: &Block<D>, b: &Block<D>) -> Block<D> {
+    let mut r = [[0.0; D]; D];
+    for i in 0..D {
+        for j in 0..D {
+            for k in 0..D {
+                r[i][j] += a[k][i] * b[k][j];
+            }
         }
     }
     r
 }
 
 #[inline]
-fn mat_mul(a: &M3, b: &M3) -> M3 {
-    let mut r = [[0.0; 3]; 3];
-    for (i, row) in r.iter_mut().enumerate() {
-        for (j, x) in row.iter_mut().enumerate() {
-            *x = a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j];
+fn mat_mul<const D: usize>(a: &Block<D>, b: &Block<D>) -> Block<D> {
+    let mut r = [[0.0; D]; D];
+    for i in 0..D {
+        for j in 0..D {
+            for k in 0..D {
+                r[i][j] += a[i][k] * b[k][j];
+            }
         }
     }
     r
 }
 
-/// Inverse of a symmetric positive definite 3x3 matrix (cofactors); None if singular.
+/// Inverse of a 2x2 or 3x3 block (cofactors); None if singular or not finite.
 #[inline]
-fn inverse(m: &M3) -> Option<M3> {
-    let c00 = m[1][1] * m[2][2] - m[1][2] * m[2][1];
-    let c01 = m[1][2] * m[2][0] - m[1][0] * m[2][2];
-    let c02 = m[1][0] * m[2][1] - m[1][1] * m[2][0];
-    let det = m[0][0] * c00 + m[0][1] * c01 + m[0][2] * c02;
-    if det.is_nan() || det.abs() <= f64::MIN_POSITIVE {
+fn inverse<const D: usize>(m: &Block<D>) -> Option<Block<D>> {
+    let mut out = [[0.0; D]; D];
+    let det = match D {
+        2 => {
+            let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+            out[0][0] = m[1][1];
+            out[0][1] = -m[0][1];
+            out[1][0] = -m[1][0];
+            out[1][1] = m[0][0];
+            det
+        }
+        3 => {
+            let c = |i: usize, j: usize| {
+                let (r0, r1) = ((i + 1) % 3, (i + 2) % 3);
+                let (c0, c1) = ((j + 1) % 3, (j + 2) % 3);
+                m[r0][c0] * m[r1][c1] - m[r0][c1] * m[r1][c0]
+            };
+            for i in 0..3 {
+                for j in 0..3 {
+                    // Cyclic minors carry their sign already; transpose for the adjugate.
+                    out[j][i] = c(i, j);
+                }
+            }
+            m[0][0] * out[0][0] + m[0][1] * out[1][0] + m[0][2] * out[2][0]
+        }
+        _ => return None,
+    };
+    if !det.is_finite() || det.abs() <= f64::MIN_POSITIVE {
         return None;
     }
     let inv = 1.0 / det;
-    Some([
-        [c00 * inv, (m[0][2] * m[2][1] - m[0][1] * m[2][2]) * inv, (m[0][1] * m[1][2] - m[0][2] * m[1][1]) * inv],
-        [c01 * inv, (m[0][0] * m[2][2] - m[0][2] * m[2][0]) * inv, (m[0][2] * m[1][0] - m[0][0] * m[1][2]) * inv],
-        [c02 * inv, (m[0][1] * m[2][0] - m[0][0] * m[2][1]) * inv, (m[0][0] * m[1][1] - m[0][1] * m[1][0]) * inv],
-    ])
+    for row in out.iter_mut() {
+        for x in row.iter_mut() {
+            *x *= inv;
+        }
+    }
+    Some(out)
 }
 
 /// The dynamics could not be solved (a non-finite or degenerate state).
@@ -196,43 +238,45 @@ pub struct SingularChain {
 }
 
 /// The block-tridiagonal factorization of the joint system for one configuration.
-#[derive(Debug, Clone, Default)]
-pub struct ChainFactor {
+/// `D = 2`: the constraints (3) only. `D = 3`: plus an implicit joint spring.
+#[derive(Debug, Clone)]
+pub struct ChainFactor<const D: usize> {
     inv_inertia: Vec<InvInertia>,
     /// l_i n_i per link.
     lever: Vec<[f64; 2]>,
     /// Inverse of the eliminated diagonal block, per joint.
-    dinv: Vec<M3>,
+    dinv: Vec<Block<D>>,
     /// S_{j, j+1}, per joint (the last unused).
-    upper: Vec<M3>,
+    upper: Vec<Block<D>>,
     /// S_{j-1, j}^T Dinv_{j-1}, per joint (the first unused).
-    lower: Vec<M3>,
-    /// Whether the joint-angle rows carry an implicit spring (else they are inactive).
-    compliant: bool,
+    lower: Vec<Block<D>>,
     // Scratch for solves.
-    rhs: Vec<[f64; 3]>,
-    lambda: Vec<[f64; 3]>,
+    rhs: Vec<[f64; D]>,
+    lambda: Vec<[f64; D]>,
 }
 
-impl ChainFactor {
+/// The plain dynamics' factorization.
+pub type ConstraintFactor = ChainFactor<2>;
+/// The integrator's factorization of M + c D^T D.
+pub type SpringFactor = ChainFactor<3>;
+
+impl<const D: usize> ChainFactor<D> {
     pub fn with_links(n: usize) -> Self {
         let nj = n.saturating_sub(1);
         Self {
             inv_inertia: vec![InvInertia::default(); n],
             lever: vec![[0.0; 2]; n],
-            dinv: vec![[[0.0; 3]; 3]; nj],
-            upper: vec![[[0.0; 3]; 3]; nj],
-            lower: vec![[[0.0; 3]; 3]; nj],
-            compliant: false,
-            rhs: vec![[0.0; 3]; nj],
-            lambda: vec![[0.0; 3]; nj],
+            dinv: vec![[[0.0; D]; D]; nj],
+            upper: vec![[[0.0; D]; D]; nj],
+            lower: vec![[[0.0; D]; D]; nj],
+            rhs: vec![[0.0; D]; nj],
+            lambda: vec![[0.0; D]; nj],
         }
     }
 
-    /// Factor the system for the link axes in `frames`. `spring` = Some(c) adds the
-    /// implicit joint spring c > 0 (the term c D^T D of the mass matrix); None leaves the
-    /// joints free, so only the constraints (3) are solved.
-    pub fn factor(&mut self, model: &Model, frames: &LinkFrames, spring: Option<f64>) -> Result<(), SingularChain> {
+    /// Factor for the link axes in `frames`; `compliance` = 1/c of the joint spring
+    /// (used only when D = 3).
+    fn factor_impl(&mut self, model: &Model, frames: &LinkFrames, compliance: f64) -> Result<(), SingularChain> {
         let n = model.link_count();
         for i in 0..n {
             let link = &model.links[i];
@@ -249,37 +293,26 @@ impl ChainFactor {
             let l = link.half_length_m;
             self.lever[i] = [l * nrm[0], l * nrm[1]];
         }
-        self.compliant = spring.is_some();
-        let compliance = spring.map_or(0.0, |c| 1.0 / c);
         let nj = n - 1;
         for j in 0..nj {
             let tail = Rows { s: 1.0, w: self.lever[j] };
             let head = Rows { s: -1.0, w: self.lever[j + 1] };
-            let mut diag = couple(tail, &self.inv_inertia[j], tail);
-            let from_head = couple(head, &self.inv_inertia[j + 1], head);
+            let mut diag: Block<D> = couple(tail, &self.inv_inertia[j], tail);
+            let from_head: Block<D> = couple(head, &self.inv_inertia[j + 1], head);
             for (d, h) in diag.iter_mut().zip(from_head.iter()) {
                 for (x, y) in d.iter_mut().zip(h.iter()) {
                     *x += y;
                 }
             }
-            let mut upper = if j + 1 < nj {
+            if D > 2 {
+                diag[2][2] += compliance;
+            }
+            let upper: Block<D> = if j + 1 < nj {
                 let next_tail = Rows { s: 1.0, w: self.lever[j + 1] };
                 couple(head, &self.inv_inertia[j + 1], next_tail)
             } else {
-                [[0.0; 3]; 3]
+                [[0.0; D]; D]
             };
-            if self.compliant {
-                diag[2][2] += compliance;
-            } else {
-                // Inactive joint-angle row: sigma = 0, decoupled.
-                for k in 0..3 {
-                    diag[2][k] = 0.0;
-                    diag[k][2] = 0.0;
-                    upper[2][k] = 0.0;
-                    upper[k][2] = 0.0;
-                }
-                diag[2][2] = 1.0;
-            }
             // Block LDL^T elimination (block Thomas algorithm).
             if j > 0 {
                 let lower = mat_t_mul(&self.upper[j - 1], &self.dinv[j - 1]);
@@ -299,23 +332,23 @@ impl ChainFactor {
 
     /// Solve for the link accelerations given per-link generalized forces
     /// `force[i] = (F_x, F_y, torque)` and the per-joint constraint right-hand sides
-    /// `beta[j]` (velocity-product terms of the second derivative of (3); the third entry
-    /// is the joint-angle row's). Writes psi_ddot and returns p_CM_ddot.
-    pub fn solve(&mut self, model: &Model, force: &[[f64; 3]], beta: &[[f64; 3]], psi_ddot: &mut [f64]) -> [f64; 2] {
+    /// `beta[j]` (velocity-product terms of the second derivative of (3); for D = 3 the
+    /// third entry is the joint-angle row's). Writes psi_ddot and returns p_CM_ddot.
+    pub fn solve(&mut self, model: &Model, force: &[[f64; 3]], beta: &[[f64; D]], psi_ddot: &mut [f64]) -> [f64; 2] {
         let n = model.link_count();
         let nj = n - 1;
         for j in 0..nj {
             let tail = Rows { s: 1.0, w: self.lever[j] };
             let head = Rows { s: -1.0, w: self.lever[j + 1] };
-            let a = rows_apply(tail, self.inv_inertia[j].apply(force[j]));
-            let b = rows_apply(head, self.inv_inertia[j + 1].apply(force[j + 1]));
-            let mut r = [beta[j][0] - a[0] - b[0], beta[j][1] - a[1] - b[1], beta[j][2] - a[2] - b[2]];
-            if !self.compliant {
-                r[2] = 0.0;
+            let a: [f64; D] = rows_apply(tail, self.inv_inertia[j].apply(force[j]));
+            let b: [f64; D] = rows_apply(head, self.inv_inertia[j + 1].apply(force[j + 1]));
+            let mut r = [0.0; D];
+            for k in 0..D {
+                r[k] = beta[j][k] - a[k] - b[k];
             }
             if j > 0 {
-                let c = mat_vec(&self.lower[j], self.rhs[j - 1]);
-                for k in 0..3 {
+                let c = mat_vec(&self.lower[j], &self.rhs[j - 1]);
+                for k in 0..D {
                     r[k] -= c[k];
                 }
             }
@@ -324,24 +357,24 @@ impl ChainFactor {
         for j in (0..nj).rev() {
             let mut y = self.rhs[j];
             if j + 1 < nj {
-                let c = mat_vec(&self.upper[j], self.lambda[j + 1]);
-                for k in 0..3 {
+                let c = mat_vec(&self.upper[j], &self.lambda[j + 1]);
+                for k in 0..D {
                     y[k] -= c[k];
                 }
             }
-            self.lambda[j] = mat_vec(&self.dinv[j], y);
+            self.lambda[j] = mat_vec(&self.dinv[j], &y);
         }
         let mut p_ddot = [0.0, 0.0];
         for i in 0..n {
             let mut f = force[i];
             if i < nj {
-                let t = rows_transpose_apply(Rows { s: 1.0, w: self.lever[i] }, self.lambda[i]);
+                let t = rows_transpose_apply(Rows { s: 1.0, w: self.lever[i] }, &self.lambda[i]);
                 for k in 0..3 {
                     f[k] += t[k];
                 }
             }
             if i > 0 {
-                let t = rows_transpose_apply(Rows { s: -1.0, w: self.lever[i] }, self.lambda[i - 1]);
+                let t = rows_transpose_apply(Rows { s: -1.0, w: self.lever[i] }, &self.lambda[i - 1]);
                 for k in 0..3 {
                     f[k] += t[k];
                 }
@@ -361,13 +394,27 @@ impl ChainFactor {
     }
 }
 
+impl ChainFactor<2> {
+    /// Factor the constraint system (3) for the link axes in `frames`.
+    pub fn factor(&mut self, model: &Model, frames: &LinkFrames) -> Result<(), SingularChain> {
+        self.factor_impl(model, frames, 0.0)
+    }
+}
+
+impl ChainFactor<3> {
+    /// Factor `M + c D^T D`: the constraints plus an implicit joint spring c > 0.
+    pub fn factor_with_spring(&mut self, model: &Model, frames: &LinkFrames, spring: f64) -> Result<(), SingularChain> {
+        self.factor_impl(model, frames, 1.0 / spring)
+    }
+}
+
 /// Scratch space of the dynamics; never serialized, reused across calls.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct DynamicsWorkspace {
     pub frames: LinkFrames,
-    pub factor: ChainFactor,
+    pub factor: ConstraintFactor,
     pub force: Vec<[f64; 3]>,
-    pub beta: Vec<[f64; 3]>,
+    pub beta: Vec<[f64; 2]>,
     pub joint_torque: Vec<f64>,
 }
 
@@ -376,9 +423,9 @@ impl DynamicsWorkspace {
         let n = model.link_count();
         Self {
             frames: LinkFrames::with_links(n),
-            factor: ChainFactor::with_links(n),
+            factor: ConstraintFactor::with_links(n),
             force: vec![[0.0; 3]; n],
-            beta: vec![[0.0; 3]; n.saturating_sub(1)],
+            beta: vec![[0.0; 2]; n.saturating_sub(1)],
             joint_torque: vec![0.0; n.saturating_sub(1)],
         }
     }
@@ -433,8 +480,8 @@ pub fn accelerations(
         let (la, lb) = (model.links[j].half_length_m, model.links[j + 1].half_length_m);
         let (ta, tb) = (ws.frames.tangent[j], ws.frames.tangent[j + 1]);
         let (wa, wb) = (la * psi_dot[j] * psi_dot[j], lb * psi_dot[j + 1] * psi_dot[j + 1]);
-        ws.beta[j] = [wa * ta[0] + wb * tb[0], wa * ta[1] + wb * tb[1], 0.0];
+        ws.beta[j] = [wa * ta[0] + wb * tb[0], wa * ta[1] + wb * tb[1]];
     }
-    ws.factor.factor(model, &ws.frames, None)?;
+    ws.factor.factor(model, &ws.frames)?;
     Ok(ws.factor.solve(model, &ws.force, &ws.beta, psi_ddot))
 }

@@ -21,7 +21,7 @@
 //! Each substep evaluates the right-hand side at every stage afresh (no reused FSAL
 //! derivative), so a command change at a step boundary is never stale.
 
-use crate::dynamics::{accelerations, ChainFactor, DynamicsWorkspace, JointDrive, SingularChain};
+use crate::dynamics::{accelerations, DynamicsWorkspace, JointDrive, SingularChain, SpringFactor};
 use crate::model::Model;
 
 /// gamma of ROS34PW2.
@@ -57,9 +57,10 @@ pub struct Integrator {
     f: Vec<f64>,
     u: [Vec<f64>; 4],
     dynamics: DynamicsWorkspace,
-    stiff: ChainFactor,
+    stiff: SpringFactor,
     stiff_force: Vec<[f64; 3]>,
     zero_beta: Vec<[f64; 3]>,
+    zero_beta2: Vec<[f64; 2]>,
     stiff_tau: Vec<f64>,
     delta: Vec<f64>,
     /// f_t: the explicit time derivative of the accelerations (velocity part only).
@@ -80,9 +81,10 @@ impl Integrator {
             f: vec![0.0; dim],
             u: [vec![0.0; dim], vec![0.0; dim], vec![0.0; dim], vec![0.0; dim]],
             dynamics: DynamicsWorkspace::new(model),
-            stiff: ChainFactor::with_links(n),
+            stiff: SpringFactor::with_links(n),
             stiff_force: vec![[0.0; 3]; n],
             zero_beta: vec![[0.0; 3]; n.saturating_sub(1)],
+            zero_beta2: vec![[0.0; 2]; n.saturating_sub(1)],
             stiff_tau: vec![0.0; n.saturating_sub(1)],
             delta: vec![0.0; n],
             f_t: vec![0.0; n + 2],
@@ -137,7 +139,7 @@ impl Integrator {
         // W = I - h gamma J, factored once for the configuration at the start of the step.
         if spring > 0.0 {
             self.dynamics.frames.update_axes(&self.y0[..n]);
-            self.stiff.factor(model, &self.dynamics.frames, Some(spring))?;
+            self.stiff.factor_with_spring(model, &self.dynamics.frames, spring)?;
         }
         for i in 0..4 {
             // Y_i = y0 + sum_j a_ij U_j
@@ -232,7 +234,7 @@ impl Integrator {
             self.stiff_force[i] = [0.0, 0.0, tq];
         }
         let factor = &mut self.dynamics.factor;
-        let p = factor.solve(model, &self.stiff_force, &self.zero_beta, &mut self.f_t[..n]);
+        let p = factor.solve(model, &self.stiff_force, &self.zero_beta2, &mut self.f_t[..n]);
         self.f_t[n] = p[0];
         self.f_t[n + 1] = p[1];
         self.has_f_t = true;

@@ -545,6 +545,12 @@ impl Scenario {
         if let Some(g) = &c.gait {
             finite("control.gait.amplitude", g.amplitude)?;
             non_negative("control.gait.frequency_hz", g.frequency_hz)?;
+            if g.frequency_hz > f64::from(self.rates.step_hz) / 2.0 {
+                return Err(ScenarioError::invalid(
+                    "control.gait.frequency_hz",
+                    format!("{} Hz is above half the step rate ({} Hz)", g.frequency_hz, self.rates.step_hz),
+                ));
+            }
             finite("control.gait.phase_offset", g.phase_offset)?;
             finite("control.gait.offset", g.offset)?;
             if c.joint_servo.is_none() {

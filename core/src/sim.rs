@@ -10,8 +10,12 @@ use crate::model::Model;
 use crate::scenario::{Scenario, ScenarioError};
 
 /// Integrator substeps per control step. Two ROS34PW2 substeps of 5 ms at 100 Hz keep the
-/// integration error far below 1e-6 m on the paper cases (see the tests and BENCHMARKS.md).
+/// integration error of the paper cases near 1e-5 over 60 s (see the tests and BENCHMARKS.md).
 pub const DEFAULT_SUBSTEPS: u32 = 2;
+
+/// Substeps per gait period at least: the gait reference moves continuously inside the
+/// step, and its accuracy (distance swum over a minute) needs h <= 1 / (400 f).
+pub const GAIT_SUBSTEPS_PER_PERIOD: f64 = 400.0;
 
 /// The dynamic state of the robot.
 #[derive(Debug, Clone, PartialEq)]
@@ -78,7 +82,8 @@ pub struct Simulation {
     model: Arc<Model>,
     controller: Controller,
     step_hz: u32,
-    substeps: u32,
+    /// Fixed substeps per step; None = the automatic choice of [`Simulation::substeps_for`].
+    substeps: Option<u32>,
     state: State,
     integrator: Integrator,
     control: ControlOutput,
@@ -102,7 +107,7 @@ impl Simulation {
         let mut sim = Self {
             controller,
             step_hz,
-            substeps: DEFAULT_SUBSTEPS,
+            substeps: None,
             state,
             integrator,
             control: ControlOutput::default(),
@@ -138,13 +143,13 @@ impl Simulation {
     pub fn rhs_evaluations(&self) -> u64 {
         self.integrator.rhs_evaluations
     }
-    /// Integrator substeps per step.
+    /// Integrator substeps of the next step.
     pub fn substeps(&self) -> u32 {
-        self.substeps
+        self.substeps_for(&self.control.actuation.joints)
     }
-    /// Change the integrator substeps per step (at least 1).
+    /// Fix the integrator substeps per step (at least 1), overriding the automatic choice.
     pub fn set_substeps(&mut self, substeps: u32) {
-        self.substeps = substeps.max(1);
+        self.substeps = Some(substeps.max(1));
     }
 
     /// Replace the state (reset); the control output is re-evaluated for it.
@@ -224,9 +229,10 @@ impl Simulation {
         self.y[n + 2..2 * n + 2].copy_from_slice(&s.psi_dot);
         self.y[2 * n + 2..].copy_from_slice(&s.p_cm_dot);
         let t0 = self.time_s();
-        let h = 1.0 / (f64::from(self.step_hz) * f64::from(self.substeps));
+        let substeps = self.substeps_for(&actuation.joints);
+        let h = 1.0 / (f64::from(self.step_hz) * f64::from(substeps));
         self.integrator
-            .advance(&self.model, &mut self.y, t0, h, self.substeps, &actuation.effector_forces_n, &actuation.joints)
+            .advance(&self.model, &mut self.y, t0, h, substeps, &actuation.effector_forces_n, &actuation.joints)
             .map_err(|source| StepError::Singular { step, source })?;
         if self.y.iter().any(|x| !x.is_finite()) {
             return Err(StepError::Diverged { step });
@@ -239,6 +245,22 @@ impl Simulation {
         s.step += 1;
         debug_assert!(s.is_finite());
         Ok(())
+    }
+
+    /// Substeps used for a step with this joint drive: the fixed number if one was set,
+    /// else [`DEFAULT_SUBSTEPS`], more for a fast gait (see [`GAIT_SUBSTEPS_PER_PERIOD`]).
+    pub fn substeps_for(&self, joints: &JointDrive) -> u32 {
+        if let Some(fixed) = self.substeps {
+            return fixed;
+        }
+        match joints {
+            JointDrive::Gait { gait, .. } => {
+                let needed = (GAIT_SUBSTEPS_PER_PERIOD * gait.frequency_hz / f64::from(self.step_hz)).ceil();
+                // Bounded so that a hostile frequency cannot stall a step.
+                DEFAULT_SUBSTEPS.max(needed.clamp(1.0, 1024.0) as u32)
+            }
+            _ => DEFAULT_SUBSTEPS,
+        }
     }
 
     /// The joint torques u at the current state for the held actuation (the CSV's u).

@@ -33,13 +33,22 @@ fn sim_with_substeps(s: &Scenario, substeps: u32) -> Simulation {
 fn production_step_agrees_with_a_32x_finer_step_over_60_s() {
     // The trajectories will be compared with an independent implementation within 1e-3 m
     // and 1e-3 rad over 60 s; our own integration error must be far below that.
-    for name in ["paper-case-1.json", "paper-case-4.json", "eel-gait.json", "open-loop-current.json"] {
-        let s = load_scenario(name);
+    let mut fast_gait: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(scenario_path("eel-gait.json")).unwrap()).unwrap();
+    fast_gait["links"]["count"] = 16.into();
+    fast_gait["control"]["gait"]["amplitude"] = 0.8.into();
+    fast_gait["control"]["gait"]["frequency_hz"] = 2.0.into();
+    let fast_gait = Scenario::from_json(&fast_gait.to_string()).unwrap();
+    let cases = ["paper-case-1.json", "paper-case-4.json", "eel-gait.json", "open-loop-current.json"]
+        .into_iter()
+        .map(|n| (n, load_scenario(n)))
+        .chain([("fast gait (16 links, 0.8 rad, 2 Hz)", fast_gait)]);
+    for (name, s) in cases {
         let mut prod = Simulation::new(&s).unwrap();
         let mut fine = sim_with_substeps(&s, 32 * prod.substeps());
         let (dp, da) = compare(&mut prod, &mut fine, 6000);
         eprintln!("{name}: max |dp| {dp:.3e} m, max |dpsi| {da:.3e} rad");
-        assert!(dp < 1e-4 && da < 1e-4, "{name}: {dp:e} m, {da:e} rad");
+        assert!(dp < 5e-5 && da < 5e-5, "{name}: {dp:e} m, {da:e} rad");
     }
 }
 
