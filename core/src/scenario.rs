@@ -34,6 +34,57 @@ pub struct Scenario {
     /// Seconds of simulated time for a batch run.
     #[serde(default = "default_duration")]
     pub duration: f64,
+    /// Who computes the commands when hosted by `usmd serve` (default `server`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mode: Option<RunMode>,
+    /// How a hosted simulation advances (default `realtime`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clock: Option<ClockMode>,
+    /// Target real-time factor of the `realtime` clock (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real_time_factor: Option<f64>,
+    /// Seconds without a client command after which `wrench` and `direct` simulations
+    /// hold safe commands (default 0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub watchdog_timeout: Option<f64>,
+}
+
+/// Who computes a hosted simulation's commands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunMode {
+    /// The whole stack of `control` runs server-side.
+    #[default]
+    Server,
+    /// A client sends tau_CM; the server allocates and runs the joint law.
+    Wrench,
+    /// A client sends effector forces and joint setpoints or torques.
+    Direct,
+}
+
+/// How a hosted simulation advances.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ClockMode {
+    /// Paced against the wall clock at `real_time_factor`.
+    #[default]
+    Realtime,
+    /// As fast as the machine allows.
+    Fast,
+    /// One step per command received or per step request.
+    Lockstep,
+}
+
+/// The most a real-time factor may be.
+pub const MAX_REAL_TIME_FACTOR: f64 = 10_000.0;
+
+/// Check a real-time factor (also used when it is changed at run time).
+pub fn check_real_time_factor(field: &str, rtf: f64) -> Result<(), ScenarioError> {
+    positive(field, rtf)?;
+    if rtf > MAX_REAL_TIME_FACTOR {
+        return Err(ScenarioError::invalid(field, format!("{rtf} exceeds the limit of {MAX_REAL_TIME_FACTOR}")));
+    }
+    Ok(())
 }
 
 fn default_name() -> String {
@@ -309,7 +360,7 @@ impl Scenario {
             let inner = err.into_inner();
             // serde_json appends " at line L column C"; the path already locates it,
             // but the position helps with syntax errors, so keep it there.
-            let field = if path == "." { "(document)".to_owned() } else { path };
+            let field = if path == "." || path == "?" { "(document)".to_owned() } else { path };
             ScenarioError::Parse { field, reason: inner.to_string() }
         })?;
         scenario.validate()?;
@@ -371,6 +422,18 @@ impl Scenario {
             ));
         }
         positive("duration", self.duration)?;
+        if let Some(rtf) = self.real_time_factor {
+            check_real_time_factor("real_time_factor", rtf)?;
+        }
+        if let Some(w) = self.watchdog_timeout {
+            positive("watchdog_timeout", w)?;
+        }
+        if self.mode == Some(RunMode::Wrench) && r < 3 {
+            return Err(ScenarioError::invalid(
+                "mode",
+                format!("wrench mode allocates tau_CM to the effectors: {r} effectors, at least 3 are needed"),
+            ));
+        }
         if self.duration * f64::from(rates.step_hz) > 1e12 {
             return Err(ScenarioError::invalid("duration", "more than 1e12 steps"));
         }

@@ -263,6 +263,20 @@ impl Simulation {
         }
     }
 
+    /// T(psi) f for the current configuration: the wrench these forces exert on the CM.
+    pub fn achieved_wrench(&self, forces_n: &[f64]) -> [f64; 3] {
+        let r = self.model.effector_count();
+        if r == 0 || forces_n.len() != r {
+            return [0.0; 3];
+        }
+        let mut frames = crate::kinematics::LinkFrames::with_links(self.model.link_count());
+        let s = &self.state;
+        frames.update(&self.model, &s.psi, s.p_cm, &s.psi_dot, s.p_cm_dot);
+        let mut t = vec![0.0; 3 * r];
+        crate::allocation::allocation_matrix(&self.model, &s.psi, &frames, s.p_cm, &mut t);
+        crate::allocation::wrench(&t, forces_n)
+    }
+
     /// The joint torques u at the current state for the held actuation (the CSV's u).
     pub fn joint_torques(&self, actuation: &Actuation) -> Vec<f64> {
         let mut u = vec![0.0; self.model.joint_count()];

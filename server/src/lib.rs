@@ -1,7 +1,15 @@
 //! # usm-server
 //!
-//! The usm-sim service (`usmd`). Today: the batch runner behind `usmd run`, which steps
-//! the same [`usm_core::Simulation`] the server will host and writes the trajectory CSV of
-//! `docs/scenario.md`.
+//! The usm-sim service (`usmd`): `usmd serve` hosts many simulations of
+//! [`usm_core::Simulation`] at fixed rates behind Zenoh and a REST API; `usmd run` is the
+//! batch runner on the same core.
 
+pub mod api;
 pub mod batch;
+pub mod bus;
+pub mod config;
+pub mod hosted;
+pub mod keys;
+pub mod registry;
+pub mod scheduler;
+pub mod serve;

@@ -16,6 +16,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Serve simulations over Zenoh and REST until SIGINT/SIGTERM.
+    Serve(usm_server::config::ServeArgs),
     /// Run one scenario as a batch job and print a summary.
     Run {
         /// The scenario file (JSON, docs/scenario.md).
@@ -35,6 +37,21 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
+        Command::Serve(args) => {
+            tracing_subscriber::fmt()
+                .with_env_filter(
+                    tracing_subscriber::EnvFilter::try_from_default_env()
+                        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
+                )
+                .with_writer(std::io::stderr)
+                .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+                .init();
+            let config = usm_server::config::ServeConfig::resolve(args)?;
+            let rt = tokio::runtime::Builder::new_multi_thread().enable_all().worker_threads(2).build()?;
+            rt.block_on(usm_server::serve::run(config, usm_server::serve::signal()))?;
+            // Zenoh's runtime threads may linger; everything is flushed and closed by now.
+            rt.shutdown_timeout(std::time::Duration::from_secs(2));
+        }
         Command::Run { scenario, duration, csv, quiet } => {
             let text = std::fs::read_to_string(&scenario).with_context(|| format!("reading {}", scenario.display()))?;
             let scen = usm_core::Scenario::from_json(&text)

@@ -1,0 +1,454 @@
+//! The REST API (axum, JSON). Errors are RFC 9457 problem details naming the field and the
+//! reason; every bad request is a 4xx, never a 5xx or a hang.
+
+use std::sync::Arc;
+
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, Query, Request, State};
+use axum::http::{header, HeaderMap, Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+use utoipa::{OpenApi, ToSchema};
+
+use crate::hosted::status_name;
+use crate::keys;
+use crate::registry::{Control, Registry, RegistryError};
+
+#[derive(Debug, Clone)]
+pub struct ApiState {
+    pub registry: Arc<Registry>,
+    pub api_token: Option<String>,
+}
+
+/// RFC 9457 problem details.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct Problem {
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub title: String,
+    pub status: u16,
+    pub detail: String,
+    /// The offending field (JSON path), when there is one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+    /// The limit that was hit, when there is one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub limit: Option<String>,
+}
+
+impl Problem {
+    pub fn new(status: StatusCode, detail: impl Into<String>) -> Self {
+        Self {
+            kind: "about:blank".into(),
+            title: status.canonical_reason().unwrap_or("error").into(),
+            status: status.as_u16(),
+            detail: detail.into(),
+            field: None,
+            limit: None,
+        }
+    }
+    fn field(mut self, f: impl Into<String>) -> Self {
+        let f = f.into();
+        if !f.is_empty() {
+            self.field = Some(f);
+        }
+        self
+    }
+}
+
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let status = StatusCode::from_u16(self.status).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+        let body = serde_json::to_vec(&self).unwrap_or_default();
+        (status, [(header::CONTENT_TYPE, "application/problem+json")], body).into_response()
+    }
+}
+
+impl From<RegistryError> for Problem {
+    fn from(e: RegistryError) -> Self {
+        match e {
+            RegistryError::Scenario(se) => {
+                let status = match se {
+                    usm_core::ScenarioError::Parse { .. } => StatusCode::BAD_REQUEST,
+                    usm_core::ScenarioError::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+                };
+                Problem::new(status, se.to_string()).field(se.field())
+            }
+            RegistryError::NotFound(_) => Problem::new(StatusCode::NOT_FOUND, e.to_string()),
+            RegistryError::Limit { field, ref limit, .. } => {
+                let status =
+                    if field.is_empty() { StatusCode::TOO_MANY_REQUESTS } else { StatusCode::UNPROCESSABLE_ENTITY };
+                let mut p = Problem::new(status, e.to_string()).field(field);
+                p.limit = Some(limit.clone());
+                p
+            }
+            RegistryError::Conflict(_) => Problem::new(StatusCode::CONFLICT, e.to_string()),
+            RegistryError::Bus(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
+        }
+    }
+}
+
+/// The Zenoh keys of a simulation.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SimKeys {
+    pub state: String,
+    pub events: String,
+    pub cmd_effectors: String,
+    pub cmd_joints: String,
+    pub cmd_wrench: String,
+    pub info: String,
+    pub control: String,
+    pub liveliness: String,
+}
+
+impl SimKeys {
+    fn of(id: &str) -> Self {
+        Self {
+            state: keys::state(id),
+            events: keys::events(id),
+            cmd_effectors: keys::cmd(id, "effectors"),
+            cmd_joints: keys::cmd(id, "joints"),
+            cmd_wrench: keys::cmd(id, "wrench"),
+            info: keys::info(id),
+            control: keys::control(id),
+            liveliness: keys::sim_root(id),
+        }
+    }
+}
+
+/// A simulation as the API shows it.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SimView {
+    pub id: String,
+    pub name: String,
+    pub server_id: String,
+    /// running, paused, faulted, waiting (lockstep)
+    pub status: String,
+    pub mode: String,
+    pub clock: String,
+    pub real_time_factor: f64,
+    pub measured_real_time_factor: f64,
+    pub step: u64,
+    pub time_s: f64,
+    pub step_hz: u32,
+    pub publish_hz: f64,
+    pub links: u32,
+    pub effectors: u32,
+    pub late_steps: u64,
+    pub commands_rejected: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fault: Option<String>,
+    pub keys: SimKeys,
+}
+
+fn view(info: usm_proto::v1::SimInfo) -> SimView {
+    let status = usm_proto::v1::SimStatus::try_from(info.status).unwrap_or_default();
+    SimView {
+        keys: SimKeys::of(&info.sim_id),
+        id: info.sim_id,
+        name: info.name,
+        server_id: info.server_id,
+        status: status_name(status).into(),
+        mode: info.mode,
+        clock: info.clock,
+        real_time_factor: info.real_time_factor,
+        measured_real_time_factor: info.measured_real_time_factor,
+        step: info.step,
+        time_s: info.time_s,
+        step_hz: info.step_hz,
+        publish_hz: info.publish_hz,
+        links: info.links,
+        effectors: info.effectors,
+        late_steps: info.late_steps,
+        commands_rejected: info.commands_rejected,
+        fault: (!info.fault.is_empty()).then_some(info.fault),
+    }
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct SimList {
+    pub server_id: String,
+    pub sims: Vec<SimView>,
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StepRequest {
+    /// Steps to take (default 1).
+    pub steps: Option<u32>,
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RateRequest {
+    pub real_time_factor: f64,
+}
+
+#[derive(Debug, Deserialize)]
+pub struct StepQuery {
+    pub steps: Option<u32>,
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "usm-sim API", description = "Create and steer underwater swimming manipulator simulations"),
+    paths(create_sim, list_sims, get_sim, delete_sim, pause_sim, resume_sim, reset_sim, step_sim, set_rate, healthz),
+    components(schemas(Problem, SimView, SimKeys, SimList, StepRequest, RateRequest))
+)]
+#[derive(Debug)]
+pub struct ApiDoc;
+
+pub fn router(state: ApiState) -> Router {
+    let limit = state.registry.limits.max_body_bytes;
+    Router::new()
+        .route("/v1/sims", post(create_sim).get(list_sims))
+        .route("/v1/sims/{id}", get(get_sim).delete(delete_sim))
+        .route("/v1/sims/{id}/pause", post(pause_sim))
+        .route("/v1/sims/{id}/resume", post(resume_sim))
+        .route("/v1/sims/{id}/reset", post(reset_sim))
+        .route("/v1/sims/{id}/step", post(step_sim))
+        .route("/v1/sims/{id}/real_time_factor", post(set_rate).put(set_rate))
+        .route("/v1/openapi.json", get(openapi))
+        .route("/healthz", get(healthz))
+        .route("/metrics", get(metrics))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::middleware::from_fn_with_state(state.clone(), guard))
+        .layer(axum::extract::DefaultBodyLimit::max(limit))
+        .with_state(state)
+}
+
+/// Bearer token on mutating requests; body size limit with a JSON answer.
+async fn guard(State(st): State<ApiState>, req: Request, next: Next) -> Response {
+    let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    if mutating {
+        if let Some(token) = &st.api_token {
+            let ok = req
+                .headers()
+                .get(header::AUTHORIZATION)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| v.strip_prefix("Bearer "))
+                .is_some_and(|t| constant_time_eq(t.as_bytes(), token.as_bytes()));
+            if !ok {
+                let mut r =
+                    Problem::new(StatusCode::UNAUTHORIZED, "this endpoint needs 'Authorization: Bearer <token>'")
+                        .into_response();
+                r.headers_mut().insert(header::WWW_AUTHENTICATE, header::HeaderValue::from_static("Bearer"));
+                return r;
+            }
+        }
+    }
+    let limit = st.registry.limits.max_body_bytes;
+    if let Some(len) =
+        req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<usize>().ok())
+    {
+        if len > limit {
+            return too_large(limit);
+        }
+    }
+    next.run(req).await
+}
+
+fn too_large(limit: usize) -> Response {
+    let mut p = Problem::new(StatusCode::PAYLOAD_TOO_LARGE, format!("request body exceeds the limit of {limit} bytes"));
+    p.limit = Some(format!("{limit} bytes"));
+    p.into_response()
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn read_body(body: Body, limit: usize) -> Result<Bytes, Response> {
+    axum::body::to_bytes(body, limit).await.map_err(|_| too_large(limit))
+}
+
+/// Create a simulation from a scenario file (`docs/scenario.md`), sent as it is.
+#[utoipa::path(post, path = "/v1/sims", request_body(content = Object, description = "a scenario (docs/scenario.md)"),
+    responses((status = 201, body = SimView), (status = 400, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem), (status = 429, body = Problem)))]
+async fn create_sim(State(st): State<ApiState>, headers: HeaderMap, body: Body) -> Response {
+    if let Some(ct) = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()) {
+        // curl --data sends form encoding by default; accept it too, the body is JSON.
+        let ok = ct.starts_with("application/json")
+            || ct.starts_with("application/x-www-form-urlencoded")
+            || ct.starts_with("text/plain");
+        if !ok {
+            return Problem::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                format!("content type {ct:?}: send the scenario as application/json"),
+            )
+            .into_response();
+        }
+    }
+    let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
+    let Ok(text) = std::str::from_utf8(&bytes) else {
+        return Problem::new(StatusCode::BAD_REQUEST, "the body is not UTF-8 text").into_response();
+    };
+    let reg = st.registry.clone();
+    let text = text.to_owned();
+    // Declaring Zenoh resources blocks briefly: keep it off the async workers.
+    let result =
+        tokio::task::spawn_blocking(move || reg.create(&text).map(|e| e.hosted.lock().info(&reg.server_id))).await;
+    match result {
+        Ok(Ok(info)) => {
+            let v = view(info);
+            let loc = format!("/v1/sims/{}", v.id);
+            (StatusCode::CREATED, [(header::LOCATION, loc)], Json(v)).into_response()
+        }
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("create failed: {e}")).into_response(),
+    }
+}
+
+#[utoipa::path(get, path = "/v1/sims", responses((status = 200, body = SimList)))]
+async fn list_sims(State(st): State<ApiState>) -> Json<SimList> {
+    let reg = &st.registry;
+    let sims = reg.list().iter().map(|e| view(e.hosted.lock().info(&reg.server_id))).collect();
+    Json(SimList { server_id: reg.server_id.clone(), sims })
+}
+
+#[utoipa::path(get, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
+async fn get_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    match st.registry.get(&id) {
+        Some(e) => Json(view(e.hosted.lock().info(&st.registry.server_id))).into_response(),
+        None => Problem::from(RegistryError::NotFound(id)).into_response(),
+    }
+}
+
+#[utoipa::path(delete, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 204), (status = 404, body = Problem)))]
+async fn delete_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    match st.registry.delete(&id) {
+        Ok(()) => StatusCode::NO_CONTENT.into_response(),
+        Err(e) => Problem::from(e).into_response(),
+    }
+}
+
+fn control(st: &ApiState, id: &str, op: Control) -> Response {
+    match st.registry.control(id, op) {
+        Ok(info) => Json(view(info)).into_response(),
+        Err(e) => Problem::from(e).into_response(),
+    }
+}
+
+#[utoipa::path(post, path = "/v1/sims/{id}/pause", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
+async fn pause_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    control(&st, &id, Control::Pause)
+}
+
+#[utoipa::path(post, path = "/v1/sims/{id}/resume", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
+async fn resume_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    control(&st, &id, Control::Resume)
+}
+
+#[utoipa::path(post, path = "/v1/sims/{id}/reset", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
+async fn reset_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    control(&st, &id, Control::Reset)
+}
+
+/// Step a paused or lockstep simulation: `?steps=N` or a body `{"steps": N}` (default 1).
+#[utoipa::path(post, path = "/v1/sims/{id}/step", params(("id" = String, Path), ("steps" = Option<u32>, Query)),
+    request_body(content = Option<StepRequest>), responses((status = 200, body = SimView), (status = 404, body = Problem), (status = 409, body = Problem)))]
+async fn step_sim(
+    State(st): State<ApiState>,
+    Path(id): Path<String>,
+    Query(q): Query<StepQuery>,
+    body: Body,
+) -> Response {
+    let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
+    let mut steps = q.steps;
+    if !bytes.iter().all(u8::is_ascii_whitespace) {
+        match serde_json::from_slice::<StepRequest>(&bytes) {
+            Ok(r) => steps = r.steps.or(steps),
+            Err(e) => {
+                return Problem::new(StatusCode::BAD_REQUEST, format!("step request: {e}"))
+                    .field("steps")
+                    .into_response()
+            }
+        }
+    }
+    let reg = st.registry.clone();
+    let op = Control::Step(steps.unwrap_or(1));
+    match tokio::task::spawn_blocking(move || reg.control(&id, op)).await {
+        Ok(Ok(info)) => Json(view(info)).into_response(),
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("step failed: {e}")).into_response(),
+    }
+}
+
+#[utoipa::path(post, path = "/v1/sims/{id}/real_time_factor", params(("id" = String, Path)), request_body = RateRequest,
+    responses((status = 200, body = SimView), (status = 404, body = Problem), (status = 422, body = Problem)))]
+async fn set_rate(State(st): State<ApiState>, Path(id): Path<String>, body: Body) -> Response {
+    let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
+    match serde_json::from_slice::<RateRequest>(&bytes) {
+        Ok(r) => control(&st, &id, Control::SetRealTimeFactor(r.real_time_factor)),
+        Err(e) => Problem::new(StatusCode::BAD_REQUEST, format!("rate request: {e}"))
+            .field("real_time_factor")
+            .into_response(),
+    }
+}
+
+async fn openapi() -> Response {
+    match ApiDoc::openapi().to_json() {
+        Ok(s) => ([(header::CONTENT_TYPE, "application/json")], s).into_response(),
+        Err(e) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
+    }
+}
+
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "the server is up")))]
+async fn healthz(State(st): State<ApiState>) -> Json<serde_json::Value> {
+    Json(serde_json::json!({"status": "ok", "server_id": st.registry.server_id, "sims": st.registry.len()}))
+}
+
+/// Prometheus text format.
+async fn metrics(State(st): State<ApiState>) -> Response {
+    use std::fmt::Write as _;
+    let reg = &st.registry;
+    let mut out = String::new();
+    let _ = writeln!(out, "# HELP usm_sims Simulations hosted.\n# TYPE usm_sims gauge\nusm_sims {}", reg.len());
+    let _ = writeln!(
+        out,
+        "# HELP usm_uptime_seconds Server uptime.\n# TYPE usm_uptime_seconds gauge\nusm_uptime_seconds {}",
+        reg.started.elapsed().as_secs_f64()
+    );
+    type Row = (String, u64, f64, u64, u64, f64);
+    type Series = (&'static str, &'static str, &'static str, fn(&Row) -> String);
+    let mut rows: Vec<Row> = Vec::new();
+    for e in reg.list() {
+        let h = e.hosted.lock();
+        rows.push((e.id.clone(), h.steps_taken, h.measured_rtf, h.late_steps, h.commands_rejected, h.sim().time_s()));
+    }
+    let series: [Series; 5] = [
+        ("usm_sim_steps_total", "counter", "Steps taken.", |r| r.1.to_string()),
+        ("usm_sim_real_time_factor", "gauge", "Measured real-time factor.", |r| r.2.to_string()),
+        ("usm_sim_late_steps_total", "counter", "Steps that ended after their next deadline.", |r| r.3.to_string()),
+        ("usm_sim_commands_rejected_total", "counter", "Commands rejected.", |r| r.4.to_string()),
+        ("usm_sim_time_seconds", "gauge", "Simulated time.", |r| r.5.to_string()),
+    ];
+    for (name, kind, help, f) in series {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
+        for r in &rows {
+            let _ = writeln!(out, "{name}{{sim=\"{}\"}} {}", r.0, f(r));
+        }
+    }
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
+}
+
+async fn not_found(uri: axum::http::Uri) -> Problem {
+    Problem::new(StatusCode::NOT_FOUND, format!("no endpoint {uri}"))
+}
+
+async fn method_not_allowed(method: Method, uri: axum::http::Uri) -> Problem {
+    Problem::new(StatusCode::METHOD_NOT_ALLOWED, format!("{method} is not allowed on {uri}"))
+}

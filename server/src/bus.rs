@@ -1,0 +1,175 @@
+//! The Zenoh side: command subscribers, the info and control queryables, liveliness.
+//!
+//! One wildcard subscriber and two wildcard queryables serve every simulation of this
+//! server (not one per simulation): their callbacks look the simulation up in the
+//! registry. A key for a simulation this server does not host is answered only when no
+//! live server could host it (its id names this server or an unknown one), so that several
+//! connected servers do not answer for each other.
+
+use std::sync::Arc;
+
+use usm_proto::v1::{self, ControlAction, EventKind};
+use usm_proto::Message;
+use zenoh::Wait;
+
+use crate::hosted::CommandKind;
+use crate::keys;
+use crate::registry::{Control, Registry, RegistryError};
+
+/// Declarations kept alive for the server's lifetime.
+#[derive(Debug)]
+pub struct BusHandles {
+    _commands: zenoh::pubsub::Subscriber<()>,
+    _info: zenoh::query::Queryable<()>,
+    _control: zenoh::query::Queryable<()>,
+    _servers: zenoh::pubsub::Subscriber<()>,
+    _token: zenoh::liveliness::LivelinessToken,
+}
+
+/// Whether this server must answer for a simulation id it does not host.
+fn answers_for_unknown(reg: &Registry, sim_id: &str) -> bool {
+    match keys::issuing_server(sim_id) {
+        Some(s) if s == reg.server_id => true,
+        Some(s) => !reg.live_servers.read().contains(s),
+        None => true,
+    }
+}
+
+fn reject_unknown(reg: &Registry, sim_id: &str, key: &str, what: &str) {
+    let ev = v1::Event {
+        sim_id: sim_id.to_owned(),
+        kind: EventKind::CommandRejected as i32,
+        message: format!("rejected {what}: no simulation {sim_id:?} (server {})", reg.server_id),
+        key: key.to_owned(),
+        ..Default::default()
+    };
+    if let Err(e) = reg.session.put(keys::events(sim_id), ev.encode_to_vec()).wait() {
+        tracing::warn!("publishing event: {e}");
+    }
+}
+
+pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
+    let session = reg.session.clone();
+    let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
+
+    let r = reg.clone();
+    let commands = session
+        .declare_subscriber(keys::ALL_COMMANDS)
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str().to_owned();
+            let Some((sim_id, rest)) = keys::parse_sim_key(&key) else { return };
+            let kind = rest.strip_prefix("cmd/").and_then(CommandKind::from_suffix);
+            let payload = sample.payload().to_bytes();
+            match (r.get(sim_id), kind) {
+                (Some(entry), Some(kind)) => {
+                    let result = entry.hosted.lock().command(kind, &payload, &key);
+                    match result {
+                        Ok(out) => entry.publish(out),
+                        Err(ev) => entry.publish_event(&ev),
+                    }
+                }
+                (Some(entry), None) => {
+                    let ev = {
+                        let mut h = entry.hosted.lock();
+                        h.commands_rejected += 1;
+                        h.event(
+                            EventKind::CommandRejected,
+                            format!("unknown command key {rest:?}: use cmd/effectors, cmd/joints or cmd/wrench"),
+                            &key,
+                        )
+                    };
+                    entry.publish_event(&ev);
+                }
+                (None, _) => {
+                    if answers_for_unknown(&r, sim_id) {
+                        reject_unknown(&r, sim_id, &key, "command");
+                    }
+                }
+            }
+        })
+        .wait()
+        .map_err(zerr)?;
+
+    let r = reg.clone();
+    let info = session
+        .declare_queryable(keys::ALL_INFO)
+        .callback(move |query| {
+            let key = query.key_expr().as_str().to_owned();
+            let Some((sim_id, _)) = keys::parse_sim_key(&key) else { return };
+            match r.get(sim_id) {
+                Some(entry) => {
+                    let info = entry.hosted.lock().info(&r.server_id);
+                    if let Err(e) = query.reply(key.clone(), info.encode_to_vec()).wait() {
+                        tracing::warn!("info reply: {e}");
+                    }
+                }
+                None if answers_for_unknown(&r, sim_id) => {
+                    let _ = query.reply_err(format!("no simulation {sim_id:?}")).wait();
+                }
+                None => {}
+            }
+        })
+        .wait()
+        .map_err(zerr)?;
+
+    let r = reg.clone();
+    let control = session
+        .declare_queryable(keys::ALL_CONTROL)
+        .callback(move |query| {
+            let key = query.key_expr().as_str().to_owned();
+            let Some((sim_id, _)) = keys::parse_sim_key(&key) else { return };
+            if r.get(sim_id).is_none() && !answers_for_unknown(&r, sim_id) {
+                return;
+            }
+            let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let reply = match handle_control(&r, sim_id, &payload) {
+                Ok(info) => v1::ControlReply { ok: true, error: String::new(), info: Some(info) },
+                Err(e) => v1::ControlReply { ok: false, error: e, info: None },
+            };
+            if let Err(e) = query.reply(key.clone(), reply.encode_to_vec()).wait() {
+                tracing::warn!("control reply: {e}");
+            }
+        })
+        .wait()
+        .map_err(zerr)?;
+
+    let r = reg.clone();
+    let servers = session
+        .liveliness()
+        .declare_subscriber(keys::ALL_SERVERS)
+        .history(true)
+        .callback(move |sample| {
+            let key = sample.key_expr().as_str();
+            let Some(id) = key.strip_prefix("usm/v1/servers/") else { return };
+            let mut live = r.live_servers.write();
+            match sample.kind() {
+                zenoh::sample::SampleKind::Put => {
+                    live.insert(id.to_owned());
+                }
+                zenoh::sample::SampleKind::Delete => {
+                    if id != r.server_id {
+                        live.remove(id);
+                    }
+                }
+            }
+        })
+        .wait()
+        .map_err(zerr)?;
+
+    let token = session.liveliness().declare_token(keys::server(&reg.server_id)).wait().map_err(zerr)?;
+    Ok(BusHandles { _commands: commands, _info: info, _control: control, _servers: servers, _token: token })
+}
+
+fn handle_control(reg: &Registry, sim_id: &str, payload: &[u8]) -> Result<v1::SimInfo, String> {
+    let req: v1::ControlRequest = usm_proto::decode("ControlRequest", payload).map_err(|e| e.to_string())?;
+    let op = match ControlAction::try_from(req.action) {
+        Ok(ControlAction::Pause) => Control::Pause,
+        Ok(ControlAction::Resume) => Control::Resume,
+        Ok(ControlAction::Reset) => Control::Reset,
+        Ok(ControlAction::Step) => Control::Step(req.steps.max(1)),
+        Ok(ControlAction::SetRealTimeFactor) => Control::SetRealTimeFactor(req.real_time_factor),
+        Ok(ControlAction::Seek) => return Err("seek applies to replays only".into()),
+        _ => return Err(format!("unknown control action {}", req.action)),
+    };
+    reg.control(sim_id, op).map_err(|e: RegistryError| e.to_string())
+}

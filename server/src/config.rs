@@ -1,0 +1,183 @@
+//! `usmd serve` settings: command line, then environment (`USMD_*`), then a TOML file,
+//! then the defaults below. Defaults bind to loopback only.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use serde::Deserialize;
+
+pub const DEFAULT_HTTP: &str = "127.0.0.1:8080";
+pub const DEFAULT_ZENOH_LISTEN: &str = "tcp/127.0.0.1:7447";
+
+/// Command-line / environment arguments of `usmd serve`. Every field is optional so that a
+/// config file can fill what the command line leaves out.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ServeArgs {
+    /// TOML config file (keys as the long options, with underscores).
+    #[arg(long, env = "USMD_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// REST API address.
+    #[arg(long, env = "USMD_HTTP")]
+    pub http: Option<SocketAddr>,
+    /// Zenoh listen endpoint ("none" for no listener).
+    #[arg(long, env = "USMD_ZENOH_LISTEN")]
+    pub zenoh_listen: Option<String>,
+    /// Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7448.
+    #[arg(long = "zenoh-connect", env = "USMD_ZENOH_CONNECT", value_delimiter = ',')]
+    pub zenoh_connect: Vec<String>,
+    /// A Zenoh config file (json5), passed through: TLS, access control, client mode...
+    #[arg(long, env = "USMD_ZENOH_CONFIG")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Start the paper's four scenarios.
+    #[arg(long)]
+    pub demo: bool,
+    /// Bearer token required by every mutating REST endpoint.
+    #[arg(long, env = "USMD_API_TOKEN", hide_env_values = true)]
+    pub api_token: Option<String>,
+    /// Most simulations this server hosts.
+    #[arg(long, env = "USMD_MAX_SIMS")]
+    pub max_sims: Option<usize>,
+    /// Most links per simulation.
+    #[arg(long, env = "USMD_MAX_LINKS")]
+    pub max_links: Option<usize>,
+    /// Fastest step rate per simulation [Hz].
+    #[arg(long, env = "USMD_MAX_STEP_HZ")]
+    pub max_step_hz: Option<u32>,
+    /// Largest REST request body [bytes].
+    #[arg(long, env = "USMD_MAX_BODY_BYTES")]
+    pub max_body_bytes: Option<usize>,
+    /// Scheduler worker threads (default: the number of cores).
+    #[arg(long, env = "USMD_WORKERS")]
+    pub workers: Option<usize>,
+    /// This server's id in keys and simulation ids (default: random).
+    #[arg(long, env = "USMD_SERVER_ID")]
+    pub server_id: Option<String>,
+    /// Seconds to finish work on SIGINT/SIGTERM before exiting anyway.
+    #[arg(long, env = "USMD_SHUTDOWN_TIMEOUT")]
+    pub shutdown_timeout: Option<f64>,
+}
+
+/// The same settings in a TOML file.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileConfig {
+    pub http: Option<SocketAddr>,
+    pub zenoh_listen: Option<String>,
+    pub zenoh_connect: Option<Vec<String>>,
+    pub zenoh_config: Option<PathBuf>,
+    pub demo: Option<bool>,
+    pub api_token: Option<String>,
+    pub max_sims: Option<usize>,
+    pub max_links: Option<usize>,
+    pub max_step_hz: Option<u32>,
+    pub max_body_bytes: Option<usize>,
+    pub workers: Option<usize>,
+    pub server_id: Option<String>,
+    pub shutdown_timeout: Option<f64>,
+}
+
+/// Limits reported in errors when hit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    pub max_sims: usize,
+    pub max_links: usize,
+    pub max_step_hz: u32,
+    pub max_body_bytes: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self { max_sims: 2000, max_links: 256, max_step_hz: 2000, max_body_bytes: 1 << 20 }
+    }
+}
+
+/// Resolved settings.
+#[derive(Debug, Clone)]
+pub struct ServeConfig {
+    pub http: SocketAddr,
+    pub zenoh_listen: Option<String>,
+    pub zenoh_connect: Vec<String>,
+    pub zenoh_config: Option<PathBuf>,
+    pub demo: bool,
+    pub api_token: Option<String>,
+    pub limits: Limits,
+    pub workers: usize,
+    pub server_id: String,
+    pub shutdown_timeout_s: f64,
+}
+
+impl ServeConfig {
+    pub fn resolve(args: ServeArgs) -> anyhow::Result<Self> {
+        let file = match &args.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))?;
+                toml::from_str::<FileConfig>(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+            }
+            None => FileConfig::default(),
+        };
+        let d = Limits::default();
+        let listen = args.zenoh_listen.or(file.zenoh_listen).unwrap_or_else(|| DEFAULT_ZENOH_LISTEN.to_owned());
+        let server_id = args.server_id.or(file.server_id).unwrap_or_else(random_id);
+        anyhow::ensure!(
+            !server_id.is_empty() && server_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
+            "server id {server_id:?}: use letters, digits and '_' only"
+        );
+        let workers = args
+            .workers
+            .or(file.workers)
+            .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2))
+            .clamp(1, 256);
+        let default_http: SocketAddr = DEFAULT_HTTP.parse().map_err(|e| anyhow::anyhow!("default address: {e}"))?;
+        Ok(Self {
+            http: args.http.or(file.http).unwrap_or(default_http),
+            zenoh_listen: (listen != "none").then_some(listen),
+            zenoh_connect: if args.zenoh_connect.is_empty() {
+                file.zenoh_connect.unwrap_or_default()
+            } else {
+                args.zenoh_connect
+            },
+            zenoh_config: args.zenoh_config.or(file.zenoh_config),
+            demo: args.demo || file.demo.unwrap_or(false),
+            api_token: args.api_token.or(file.api_token).filter(|t| !t.is_empty()),
+            limits: Limits {
+                max_sims: args.max_sims.or(file.max_sims).unwrap_or(d.max_sims),
+                max_links: args.max_links.or(file.max_links).unwrap_or(d.max_links),
+                max_step_hz: args.max_step_hz.or(file.max_step_hz).unwrap_or(d.max_step_hz),
+                max_body_bytes: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(d.max_body_bytes),
+            },
+            workers,
+            server_id,
+            shutdown_timeout_s: args.shutdown_timeout.or(file.shutdown_timeout).unwrap_or(5.0).clamp(0.1, 600.0),
+        })
+    }
+
+    /// The Zenoh configuration: the user's file as given, else peer mode with our endpoints
+    /// and multicast scouting off. Explicit endpoints override the file's.
+    pub fn zenoh(&self) -> anyhow::Result<zenoh::Config> {
+        let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh config: {e}");
+        let mut c = match &self.zenoh_config {
+            Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+            None => {
+                let mut c = zenoh::Config::default();
+                c.insert_json5("mode", "\"peer\"").map_err(zerr)?;
+                c.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
+                c.insert_json5("listen/endpoints", "[]").map_err(zerr)?;
+                c
+            }
+        };
+        if let Some(l) = &self.zenoh_listen {
+            c.insert_json5("listen/endpoints", &serde_json::to_string(&[l]).unwrap_or_default()).map_err(zerr)?;
+        }
+        if !self.zenoh_connect.is_empty() {
+            c.insert_json5("connect/endpoints", &serde_json::to_string(&self.zenoh_connect).unwrap_or_default())
+                .map_err(zerr)?;
+        }
+        Ok(c)
+    }
+}
+
+fn random_id() -> String {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::from_os_rng();
+    (0..8).map(|_| char::from(b"0123456789abcdef"[rng.random_range(0..16)])).collect()
+}

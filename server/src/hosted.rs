@@ -1,0 +1,492 @@
+//! One hosted simulation: the core `Simulation` plus what hosting adds (run mode, clock,
+//! held client commands, watchdog, status, counters). No I/O here: the scheduler and the
+//! bus call in, and get back the messages to publish.
+
+use std::time::{Duration, Instant};
+
+use usm_core::allocation::{allocate, allocation_matrix};
+use usm_core::control::{joint_heading, Actuation, JointDrive, ServoGains};
+use usm_core::kinematics::LinkFrames;
+use usm_core::scenario::{ClockMode, RunMode};
+use usm_core::{Scenario, Simulation, State};
+use usm_proto::v1::{self, EventKind, SimStatus};
+use usm_proto::{check_values, decode, CommandError};
+
+/// Default watchdog timeout of `wrench` and `direct` simulations [s].
+pub const DEFAULT_WATCHDOG_S: f64 = 0.5;
+
+/// Which command key a payload came on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandKind {
+    Effectors,
+    Joints,
+    Wrench,
+}
+
+impl CommandKind {
+    pub fn from_suffix(s: &str) -> Option<Self> {
+        match s {
+            "effectors" => Some(Self::Effectors),
+            "joints" => Some(Self::Joints),
+            "wrench" => Some(Self::Wrench),
+            _ => None,
+        }
+    }
+    pub fn suffix(self) -> &'static str {
+        match self {
+            Self::Effectors => "effectors",
+            Self::Joints => "joints",
+            Self::Wrench => "wrench",
+        }
+    }
+}
+
+/// A client's joint command.
+#[derive(Debug, Clone, PartialEq)]
+enum JointHold {
+    Setpoints(Vec<f64>),
+    Torques(Vec<f64>),
+}
+
+/// What a step produced for the bus.
+#[derive(Debug, Default)]
+pub struct StepOutput {
+    /// The state to publish (when the publication rate says so).
+    pub state: Option<v1::State>,
+    pub events: Vec<v1::Event>,
+}
+
+/// Run state of a hosted simulation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Status {
+    Running,
+    Paused,
+    Faulted,
+}
+
+/// The hosted simulation. Lives behind a mutex in the registry.
+#[derive(Debug)]
+pub struct Hosted {
+    pub id: String,
+    pub scenario: Scenario,
+    pub mode: RunMode,
+    pub clock: ClockMode,
+    pub real_time_factor: f64,
+    pub status: Status,
+    pub fault: Option<String>,
+    sim: Simulation,
+    initial: State,
+    frames: LinkFrames,
+    t_matrix: Vec<f64>,
+    /// Client commands, held until replaced.
+    effectors: Option<Vec<f64>>,
+    joints: Option<JointHold>,
+    wrench: Option<[f64; 3]>,
+    last_command: Option<Instant>,
+    watchdog: Duration,
+    watchdog_tripped: bool,
+    /// Setpoints latched when the watchdog tripped: the joints are held where they were.
+    safe_setpoints: Vec<f64>,
+    /// The actuation applied by the last step (for the state message).
+    applied: Actuation,
+    /// Publish every k-th step via a phase accumulator (publish_hz need not divide step_hz).
+    publish_phase: f64,
+    pub commands_rejected: u64,
+    pub late_steps: u64,
+    pub steps_taken: u64,
+    /// (wall, sim time) at the start of the current measurement window.
+    rtf_window: (Instant, f64),
+    pub measured_rtf: f64,
+}
+
+fn now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
+        .unwrap_or(0)
+}
+
+impl Hosted {
+    /// Host a validated scenario.
+    pub fn new(id: String, scenario: Scenario) -> Result<Self, usm_core::ScenarioError> {
+        let sim = Simulation::new(&scenario)?;
+        let n = sim.model().link_count();
+        let initial = sim.state().clone();
+        let applied = sim.control().actuation.clone();
+        Ok(Self {
+            id,
+            mode: scenario.mode.unwrap_or_default(),
+            clock: scenario.clock.unwrap_or_default(),
+            real_time_factor: scenario.real_time_factor.unwrap_or(1.0),
+            watchdog: Duration::from_secs_f64(scenario.watchdog_timeout.unwrap_or(DEFAULT_WATCHDOG_S)),
+            scenario,
+            status: Status::Running,
+            fault: None,
+            sim,
+            initial,
+            frames: LinkFrames::with_links(n),
+            t_matrix: Vec::new(),
+            effectors: None,
+            joints: None,
+            wrench: None,
+            last_command: None,
+            watchdog_tripped: false,
+            safe_setpoints: vec![0.0; n - 1],
+            applied,
+            publish_phase: 1.0,
+            commands_rejected: 0,
+            late_steps: 0,
+            steps_taken: 0,
+            rtf_window: (Instant::now(), 0.0),
+            measured_rtf: 0.0,
+        })
+    }
+
+    pub fn sim(&self) -> &Simulation {
+        &self.sim
+    }
+
+    /// Wall-clock period of one step at the target real-time factor.
+    pub fn period(&self) -> Duration {
+        Duration::from_secs_f64(1.0 / (f64::from(self.sim.step_hz()) * self.real_time_factor))
+    }
+
+    /// Whether the scheduler paces this simulation (else steps come from commands/requests).
+    pub fn is_scheduled(&self) -> bool {
+        self.status == Status::Running && self.clock != ClockMode::Lockstep
+    }
+
+    pub fn wire_status(&self) -> SimStatus {
+        match self.status {
+            Status::Running if self.clock == ClockMode::Lockstep => SimStatus::Waiting,
+            Status::Running => SimStatus::Running,
+            Status::Paused => SimStatus::Paused,
+            Status::Faulted => SimStatus::Faulted,
+        }
+    }
+
+    pub fn event(&self, kind: EventKind, message: impl Into<String>, key: &str) -> v1::Event {
+        v1::Event {
+            sim_id: self.id.clone(),
+            step: self.sim.state().step,
+            time_s: self.sim.time_s(),
+            kind: kind as i32,
+            message: message.into(),
+            key: key.to_owned(),
+            wall_time_ns: now_ns(),
+        }
+    }
+
+    /// The current state as a message (for `info`, replies and forced publications).
+    pub fn state_message(&self) -> v1::State {
+        usm_proto::state_message(&self.id, &self.sim, &self.next_actuation_preview(), self.wire_status(), now_ns())
+    }
+
+    fn next_actuation_preview(&self) -> Actuation {
+        if self.mode == RunMode::Server {
+            self.sim.control().actuation.clone()
+        } else {
+            self.applied.clone()
+        }
+    }
+
+    /// Decode, check and hold a client command. In lockstep, the command also takes a step.
+    pub fn command(&mut self, kind: CommandKind, payload: &[u8], key: &str) -> Result<StepOutput, v1::Event> {
+        match self.apply_command(kind, payload) {
+            Ok(()) => {
+                self.last_command = Some(Instant::now());
+                let mut out = StepOutput::default();
+                if self.watchdog_tripped {
+                    self.watchdog_tripped = false;
+                    out.events.push(self.event(EventKind::Watchdog, "client commands resumed", key));
+                }
+                if self.clock == ClockMode::Lockstep && self.status == Status::Running {
+                    let step = self.step(Instant::now());
+                    out.state = step.state;
+                    out.events.extend(step.events);
+                }
+                Ok(out)
+            }
+            Err(e) => {
+                self.commands_rejected += 1;
+                Err(self.event(EventKind::CommandRejected, format!("rejected {}: {e}", kind.suffix()), key))
+            }
+        }
+    }
+
+    fn apply_command(&mut self, kind: CommandKind, payload: &[u8]) -> Result<(), CommandError> {
+        let model = self.sim.model();
+        let (r, nj) = (model.effector_count(), model.joint_count());
+        match kind {
+            CommandKind::Effectors => {
+                let c: v1::EffectorCommand = decode("EffectorCommand", payload)?;
+                if self.mode != RunMode::Direct {
+                    return Err(CommandError::Invalid(format!(
+                        "effector commands need direct mode; this simulation runs in {:?} mode",
+                        self.mode
+                    )));
+                }
+                check_values("forces", &c.forces, r)?;
+                self.effectors = Some(c.forces);
+            }
+            CommandKind::Joints => {
+                let c: v1::JointCommand = decode("JointCommand", payload)?;
+                if self.mode != RunMode::Direct {
+                    return Err(CommandError::Invalid(format!(
+                        "joint commands need direct mode; this simulation runs in {:?} mode",
+                        self.mode
+                    )));
+                }
+                check_values("values", &c.values, nj)?;
+                let hold = match v1::JointCommandKind::try_from(c.kind) {
+                    Ok(v1::JointCommandKind::Setpoints) => {
+                        if self.sim.controller().servo.is_none() {
+                            return Err(CommandError::Invalid(
+                                "joint setpoints need a joint_servo block in the scenario; send torques instead".into(),
+                            ));
+                        }
+                        JointHold::Setpoints(c.values)
+                    }
+                    Ok(v1::JointCommandKind::Torques) => JointHold::Torques(c.values),
+                    _ => {
+                        return Err(CommandError::Invalid(format!("kind {} is neither SETPOINTS nor TORQUES", c.kind)))
+                    }
+                };
+                self.joints = Some(hold);
+            }
+            CommandKind::Wrench => {
+                let c: v1::WrenchCommand = decode("WrenchCommand", payload)?;
+                if self.mode != RunMode::Wrench {
+                    return Err(CommandError::Invalid(format!(
+                        "wrench commands need wrench mode; this simulation runs in {:?} mode",
+                        self.mode
+                    )));
+                }
+                let w: [f64; 3] =
+                    c.wrench.ok_or_else(|| CommandError::Invalid("the wrench field is missing".into()))?.into();
+                check_values("wrench", &w, 3)?;
+                self.wrench = Some(w);
+            }
+        }
+        Ok(())
+    }
+
+    /// The actuation of the next step in `wrench` and `direct` modes.
+    fn client_actuation(&mut self, now: Instant) -> (Actuation, Option<v1::Event>) {
+        let model = self.sim.model().clone();
+        let (r, nj) = (model.effector_count(), model.joint_count());
+        let silent = self.last_command.is_none_or(|t| now.duration_since(t) > self.watchdog);
+        // Lockstep runs on commands: a quiet client is not a fault there.
+        let watchdog_applies = self.clock != ClockMode::Lockstep;
+        let mut event = None;
+        if watchdog_applies && silent && !self.watchdog_tripped {
+            self.watchdog_tripped = true;
+            self.safe_setpoints = self.sim.state().joint_angles().collect();
+            if self.last_command.is_some() {
+                event = Some(self.event(
+                    EventKind::Watchdog,
+                    format!(
+                        "no client command for {:.3} s: holding zero forces and the current joint angles",
+                        self.watchdog.as_secs_f64()
+                    ),
+                    "",
+                ));
+            }
+        }
+        let servo = self.sim.controller().servo;
+        let hold_joints = |q: Vec<f64>, servo: Option<ServoGains>| match servo {
+            Some(g) => JointDrive::Servo { q_ref: q, kp: g.kp, kd: g.kd },
+            None => JointDrive::Torque(vec![0.0; nj]),
+        };
+        if watchdog_applies && self.watchdog_tripped {
+            return (
+                Actuation { effector_forces_n: vec![0.0; r], joints: hold_joints(self.safe_setpoints.clone(), servo) },
+                event,
+            );
+        }
+        let actuation = match self.mode {
+            RunMode::Direct => Actuation {
+                effector_forces_n: self.effectors.clone().unwrap_or_else(|| vec![0.0; r]),
+                joints: match &self.joints {
+                    Some(JointHold::Torques(u)) => JointDrive::Torque(u.clone()),
+                    Some(JointHold::Setpoints(q)) => hold_joints(q.clone(), servo),
+                    None => hold_joints(vec![0.0; nj], servo),
+                },
+            },
+            RunMode::Wrench | RunMode::Server => {
+                // Allocation (27), (32) of the client's wrench; joint law (33) from the
+                // scenario's guidance, as the server-side stack would run it.
+                let s = self.sim.state();
+                self.frames.update(&model, &s.psi, s.p_cm, &s.psi_dot, s.p_cm_dot);
+                self.t_matrix.resize(3 * r, 0.0);
+                allocation_matrix(&model, &s.psi, &self.frames, s.p_cm, &mut self.t_matrix);
+                let weights = self
+                    .scenario
+                    .control
+                    .allocation
+                    .as_ref()
+                    .and_then(|a| a.weights.clone())
+                    .unwrap_or_else(|| vec![1.0; r]);
+                let tau = self.wrench.unwrap_or([0.0; 3]);
+                let a = allocate(&model, &self.t_matrix, &weights, tau);
+                let c = self.sim.control();
+                let gain = self.scenario.control.joint_heading_gain.unwrap_or(0.0);
+                let q = if gain != 0.0 {
+                    joint_heading(gain, c.guidance.heading_ref_rad, s.psi[model.link_count() - 1])
+                } else {
+                    0.0
+                };
+                Actuation { effector_forces_n: a.forces_n, joints: hold_joints(vec![q; nj], servo) }
+            }
+        };
+        (actuation, event)
+    }
+
+    /// Take one step with the mode's commands. Publishes (returns) the new state when due.
+    pub fn step(&mut self, now: Instant) -> StepOutput {
+        let mut out = StepOutput::default();
+        if self.status == Status::Faulted {
+            return out;
+        }
+        let result = if self.mode == RunMode::Server {
+            let r = self.sim.step();
+            self.applied = self.sim.control().actuation.clone();
+            r
+        } else {
+            let (actuation, event) = self.client_actuation(now);
+            out.events.extend(event);
+            let r = self.sim.step_with(&actuation);
+            self.applied = actuation;
+            r
+        };
+        if let Err(e) = result {
+            self.status = Status::Faulted;
+            let msg = format!("simulation faulted: {e}");
+            self.fault = Some(msg.clone());
+            out.events.push(self.event(EventKind::Fault, msg, ""));
+            out.state = Some(self.state_message());
+            return out;
+        }
+        self.steps_taken += 1;
+        self.update_rtf(now);
+        let hz = f64::from(self.sim.step_hz());
+        self.publish_phase += self.scenario.rates.publish_hz / hz;
+        // In lockstep the client sets the pace: every step is published.
+        if self.clock == ClockMode::Lockstep || self.publish_phase >= 1.0 - 1e-9 {
+            self.publish_phase = (self.publish_phase - 1.0).max(0.0);
+            out.state = Some(self.state_message());
+        }
+        out
+    }
+
+    fn update_rtf(&mut self, now: Instant) {
+        let (t0, sim0) = self.rtf_window;
+        let wall = now.duration_since(t0).as_secs_f64();
+        if wall >= 1.0 {
+            self.measured_rtf = (self.sim.time_s() - sim0) / wall;
+            self.rtf_window = (now, self.sim.time_s());
+        }
+    }
+
+    /// Restart the measurement window (after a pause or a rate change).
+    pub fn restart_rtf_window(&mut self, now: Instant) {
+        self.rtf_window = (now, self.sim.time_s());
+    }
+
+    pub fn pause(&mut self) -> Option<v1::Event> {
+        (self.status == Status::Running).then(|| {
+            self.status = Status::Paused;
+            self.event(EventKind::Paused, "paused", "")
+        })
+    }
+
+    pub fn resume(&mut self, now: Instant) -> Option<v1::Event> {
+        (self.status == Status::Paused).then(|| {
+            self.status = Status::Running;
+            self.restart_rtf_window(now);
+            // A client that was quiet while paused is not at fault.
+            if self.last_command.is_some() {
+                self.last_command = Some(now);
+            }
+            self.event(EventKind::Resumed, "resumed", "")
+        })
+    }
+
+    /// Back to the initial state; commands cleared; a faulted simulation runs again.
+    pub fn reset(&mut self, now: Instant) -> v1::Event {
+        self.sim.set_state(self.initial.clone());
+        self.applied = self.sim.control().actuation.clone();
+        self.effectors = None;
+        self.joints = None;
+        self.wrench = None;
+        self.last_command = None;
+        self.watchdog_tripped = false;
+        if self.status == Status::Faulted {
+            self.status = Status::Running;
+            self.fault = None;
+        }
+        self.publish_phase = 1.0;
+        self.restart_rtf_window(now);
+        self.event(EventKind::Reset, "reset to the initial state", "")
+    }
+
+    pub fn set_real_time_factor(&mut self, rtf: f64, now: Instant) -> Result<v1::Event, usm_core::ScenarioError> {
+        usm_core::scenario::check_real_time_factor("real_time_factor", rtf)?;
+        self.real_time_factor = rtf;
+        self.restart_rtf_window(now);
+        Ok(self.event(EventKind::RateChanged, format!("real-time factor set to {rtf}"), ""))
+    }
+
+    /// Info for queries and REST.
+    pub fn info(&self, server_id: &str) -> v1::SimInfo {
+        let model = self.sim.model();
+        v1::SimInfo {
+            sim_id: self.id.clone(),
+            server_id: server_id.to_owned(),
+            name: self.scenario.name.clone(),
+            status: self.wire_status() as i32,
+            mode: mode_name(self.mode).into(),
+            clock: clock_name(self.clock).into(),
+            real_time_factor: self.real_time_factor,
+            links: u32::try_from(model.link_count()).unwrap_or(u32::MAX),
+            effectors: u32::try_from(model.effector_count()).unwrap_or(u32::MAX),
+            step: self.sim.state().step,
+            time_s: self.sim.time_s(),
+            measured_real_time_factor: self.measured_rtf,
+            late_steps: self.late_steps,
+            commands_rejected: self.commands_rejected,
+            step_hz: self.sim.step_hz(),
+            publish_hz: self.scenario.rates.publish_hz,
+            scenario_json: self.scenario.to_json(),
+            fault: self.fault.clone().unwrap_or_default(),
+        }
+    }
+}
+
+pub fn mode_name(m: RunMode) -> &'static str {
+    match m {
+        RunMode::Server => "server",
+        RunMode::Wrench => "wrench",
+        RunMode::Direct => "direct",
+    }
+}
+
+pub fn clock_name(c: ClockMode) -> &'static str {
+    match c {
+        ClockMode::Realtime => "realtime",
+        ClockMode::Fast => "fast",
+        ClockMode::Lockstep => "lockstep",
+    }
+}
+
+pub fn status_name(s: SimStatus) -> &'static str {
+    match s {
+        SimStatus::Running => "running",
+        SimStatus::Paused => "paused",
+        SimStatus::Faulted => "faulted",
+        SimStatus::Waiting => "waiting",
+        SimStatus::Replay => "replay",
+        SimStatus::Finished => "finished",
+        SimStatus::Unspecified => "unspecified",
+    }
+}

@@ -1,0 +1,293 @@
+//! The simulations this server hosts, and the operations on them shared by the REST API
+//! and the Zenoh control queryable.
+//!
+//! Ownership: the registry owns one `Arc<Entry>` per simulation; the scheduler's worker
+//! holds another while the simulation is scheduled. Deleting removes it from the map and
+//! marks it deleted; the worker drops its reference at the next tick, and the liveliness
+//! token and publishers go with the last reference.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use parking_lot::{Mutex, RwLock};
+use usm_core::Scenario;
+use usm_proto::v1::{self, EventKind};
+use usm_proto::Message;
+use zenoh::Wait;
+
+use crate::config::Limits;
+use crate::hosted::{Hosted, StepOutput};
+use crate::keys;
+use crate::scheduler::Scheduler;
+
+/// One hosted simulation with its bus handles.
+#[derive(Debug)]
+pub struct Entry {
+    pub id: String,
+    pub hosted: Mutex<Hosted>,
+    state_pub: zenoh::pubsub::Publisher<'static>,
+    events_pub: zenoh::pubsub::Publisher<'static>,
+    _token: zenoh::liveliness::LivelinessToken,
+    /// The worker this simulation is assigned to.
+    pub worker: usize,
+    /// Whether the worker currently holds it in its queue; read and written under
+    /// `hosted`'s lock so that resume and the worker agree.
+    pub queued: AtomicBool,
+    pub deleted: AtomicBool,
+}
+
+impl Entry {
+    /// Publish what a step or a command produced.
+    pub fn publish(&self, out: StepOutput) {
+        if let Some(s) = out.state {
+            if let Err(e) = self.state_pub.put(s.encode_to_vec()).wait() {
+                tracing::warn!(sim = %self.id, "publishing state: {e}");
+            }
+        }
+        for ev in out.events {
+            self.publish_event(&ev);
+        }
+    }
+
+    pub fn publish_event(&self, ev: &v1::Event) {
+        if let Err(e) = self.events_pub.put(ev.encode_to_vec()).wait() {
+            tracing::warn!(sim = %self.id, "publishing event: {e}");
+        }
+    }
+}
+
+/// Why an operation failed; the REST layer maps these to problem details.
+#[derive(Debug, thiserror::Error)]
+pub enum RegistryError {
+    #[error("{0}")]
+    Scenario(#[from] usm_core::ScenarioError),
+    #[error("no simulation {0:?} on this server")]
+    NotFound(String),
+    #[error("limit reached: {what} (limit {limit})")]
+    Limit { what: &'static str, field: &'static str, limit: String },
+    #[error("{0}")]
+    Conflict(String),
+    #[error("zenoh: {0}")]
+    Bus(String),
+}
+
+/// A control operation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Control {
+    Pause,
+    Resume,
+    Reset,
+    Step(u32),
+    SetRealTimeFactor(f64),
+}
+
+/// Most steps one step request may take.
+pub const MAX_STEPS_PER_REQUEST: u32 = 1_000_000;
+
+#[derive(Debug)]
+pub struct Registry {
+    pub server_id: String,
+    pub limits: Limits,
+    pub session: zenoh::Session,
+    sims: RwLock<BTreeMap<String, Arc<Entry>>>,
+    next_id: AtomicU64,
+    pub scheduler: Scheduler,
+    /// Servers seen alive on the bus (liveliness), ours included.
+    pub live_servers: RwLock<std::collections::BTreeSet<String>>,
+    pub started: Instant,
+}
+
+impl Registry {
+    pub fn new(server_id: String, limits: Limits, session: zenoh::Session, scheduler: Scheduler) -> Self {
+        let mut live = std::collections::BTreeSet::new();
+        live.insert(server_id.clone());
+        Self {
+            server_id,
+            limits,
+            session,
+            sims: RwLock::new(BTreeMap::new()),
+            next_id: AtomicU64::new(1),
+            scheduler,
+            live_servers: RwLock::new(live),
+            started: Instant::now(),
+        }
+    }
+
+    pub fn get(&self, id: &str) -> Option<Arc<Entry>> {
+        self.sims.read().get(id).cloned()
+    }
+
+    pub fn list(&self) -> Vec<Arc<Entry>> {
+        self.sims.read().values().cloned().collect()
+    }
+
+    pub fn len(&self) -> usize {
+        self.sims.read().len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Parse, check limits, host and schedule a scenario.
+    pub fn create(&self, json: &str) -> Result<Arc<Entry>, RegistryError> {
+        let scenario = Scenario::from_json(json)?;
+        self.create_from(scenario)
+    }
+
+    pub fn create_from(&self, scenario: Scenario) -> Result<Arc<Entry>, RegistryError> {
+        let l = &self.limits;
+        if scenario.link_count() > l.max_links {
+            return Err(RegistryError::Limit {
+                what: "links per simulation",
+                field: if matches!(scenario.links, usm_core::scenario::LinksSpec::Uniform(_)) {
+                    "links.count"
+                } else {
+                    "links"
+                },
+                limit: l.max_links.to_string(),
+            });
+        }
+        if scenario.rates.step_hz > l.max_step_hz {
+            return Err(RegistryError::Limit {
+                what: "step rate",
+                field: "rates.step_hz",
+                limit: format!("{} Hz", l.max_step_hz),
+            });
+        }
+        if self.len() >= l.max_sims {
+            return Err(RegistryError::Limit {
+                what: "simulations per server",
+                field: "",
+                limit: l.max_sims.to_string(),
+            });
+        }
+        let n = self.next_id.fetch_add(1, Ordering::Relaxed);
+        let id = format!("{}-{n}", self.server_id);
+        let hosted = Hosted::new(id.clone(), scenario)?;
+        let bus = |e: zenoh::Error| RegistryError::Bus(e.to_string());
+        let state_pub = self.session.declare_publisher(keys::state(&id)).wait().map_err(bus)?;
+        let events_pub = self.session.declare_publisher(keys::events(&id)).wait().map_err(bus)?;
+        let token = self.session.liveliness().declare_token(keys::sim_root(&id)).wait().map_err(bus)?;
+        let scheduled = hosted.is_scheduled();
+        let created = hosted.event(EventKind::Created, format!("created from scenario {:?}", hosted.scenario.name), "");
+        let entry = Arc::new(Entry {
+            id: id.clone(),
+            hosted: Mutex::new(hosted),
+            state_pub,
+            events_pub,
+            _token: token,
+            worker: self.scheduler.pick_worker(),
+            queued: AtomicBool::new(false),
+            deleted: AtomicBool::new(false),
+        });
+        {
+            let mut sims = self.sims.write();
+            if sims.len() >= l.max_sims {
+                return Err(RegistryError::Limit {
+                    what: "simulations per server",
+                    field: "",
+                    limit: l.max_sims.to_string(),
+                });
+            }
+            sims.insert(id.clone(), entry.clone());
+        }
+        entry.publish_event(&created);
+        // Publish the initial state so that subscribers see step 0.
+        let initial = entry.hosted.lock().state_message();
+        entry.publish(StepOutput { state: Some(initial), events: Vec::new() });
+        if scheduled {
+            self.enqueue(&entry);
+        }
+        tracing::info!(sim = %id, "created");
+        Ok(entry)
+    }
+
+    fn enqueue(&self, entry: &Arc<Entry>) {
+        if !entry.queued.swap(true, Ordering::AcqRel) {
+            self.scheduler.schedule(entry.clone());
+        }
+    }
+
+    pub fn delete(&self, id: &str) -> Result<(), RegistryError> {
+        let entry = self.sims.write().remove(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
+        entry.deleted.store(true, Ordering::Release);
+        let ev = entry.hosted.lock().event(EventKind::Deleted, "deleted", "");
+        entry.publish_event(&ev);
+        tracing::info!(sim = %id, "deleted");
+        Ok(())
+    }
+
+    /// Pause, resume, reset, step or change the rate; returns the info afterwards.
+    pub fn control(&self, id: &str, op: Control) -> Result<v1::SimInfo, RegistryError> {
+        let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
+        let now = Instant::now();
+        let mut h = entry.hosted.lock();
+        let mut out = StepOutput::default();
+        match op {
+            Control::Pause => out.events.extend(h.pause()),
+            Control::Resume => {
+                out.events.extend(h.resume(now));
+                if h.is_scheduled() && !entry.queued.swap(true, Ordering::AcqRel) {
+                    self.scheduler.schedule(entry.clone());
+                }
+            }
+            Control::Reset => {
+                out.events.push(h.reset(now));
+                out.state = Some(h.state_message());
+                if h.is_scheduled() && !entry.queued.swap(true, Ordering::AcqRel) {
+                    self.scheduler.schedule(entry.clone());
+                }
+            }
+            Control::Step(k) => {
+                if h.is_scheduled() {
+                    return Err(RegistryError::Conflict(format!(
+                        "simulation {id} is running on its clock; pause it (or use the lockstep clock) to step it"
+                    )));
+                }
+                if h.status == crate::hosted::Status::Faulted {
+                    return Err(RegistryError::Conflict(format!("simulation {id} is faulted; reset it first")));
+                }
+                if k == 0 || k > MAX_STEPS_PER_REQUEST {
+                    return Err(RegistryError::Limit {
+                        what: "steps per request",
+                        field: "steps",
+                        limit: format!("1..={MAX_STEPS_PER_REQUEST}"),
+                    });
+                }
+                for _ in 0..k {
+                    let o = h.step(now);
+                    // Publish every state of a lockstep run; when paused, only the last.
+                    if h.clock == usm_core::scenario::ClockMode::Lockstep {
+                        drop(h);
+                        entry.publish(o);
+                        h = entry.hosted.lock();
+                    } else {
+                        out.events.extend(o.events);
+                    }
+                    if h.status == crate::hosted::Status::Faulted {
+                        break;
+                    }
+                }
+                if h.clock != usm_core::scenario::ClockMode::Lockstep {
+                    out.state = Some(h.state_message());
+                }
+            }
+            Control::SetRealTimeFactor(rtf) => out.events.push(h.set_real_time_factor(rtf, now)?),
+        }
+        let info = h.info(&self.server_id);
+        drop(h);
+        entry.publish(out);
+        Ok(info)
+    }
+
+    /// Delete everything (shutdown).
+    pub fn clear(&self) {
+        let all: Vec<_> = std::mem::take(&mut *self.sims.write()).into_values().collect();
+        for e in all {
+            e.deleted.store(true, Ordering::Release);
+        }
+    }
+}

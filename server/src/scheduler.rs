@@ -1,0 +1,210 @@
+//! The fixed-rate scheduler: a bounded pool of worker threads (not a thread per
+//! simulation). Each simulation belongs to one worker; each worker keeps a min-heap of
+//! absolute deadlines, sleeps until the earliest, steps that simulation and re-queues it
+//! at `deadline + period`, so that time does not drift. A step that ends after its next
+//! deadline counts as late; a simulation more than a second behind is resynchronised.
+//!
+//! Channel policy: each worker's inbox is an unbounded std channel of *commands to the
+//! worker* (schedule this simulation, stop), not of data: at most one message per
+//! simulation state change, bounded by the number of simulations.
+
+use std::cmp::Ordering as CmpOrdering;
+use std::collections::BinaryHeap;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::mpsc::{channel, Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use parking_lot::Mutex;
+use usm_core::scenario::ClockMode;
+
+use crate::registry::Entry;
+
+enum Msg {
+    Schedule(Arc<Entry>),
+    Stop,
+}
+
+struct Due {
+    deadline: Instant,
+    seq: u64,
+    entry: Arc<Entry>,
+}
+
+impl PartialEq for Due {
+    fn eq(&self, o: &Self) -> bool {
+        self.deadline == o.deadline && self.seq == o.seq
+    }
+}
+impl Eq for Due {}
+impl PartialOrd for Due {
+    fn partial_cmp(&self, o: &Self) -> Option<CmpOrdering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Due {
+    // Reversed: BinaryHeap is a max-heap and we want the earliest deadline first.
+    fn cmp(&self, o: &Self) -> CmpOrdering {
+        o.deadline.cmp(&self.deadline).then(o.seq.cmp(&self.seq))
+    }
+}
+
+#[derive(Debug)]
+struct Worker {
+    tx: Sender<Msg>,
+    load: Arc<AtomicUsize>,
+}
+
+/// Handle to the worker pool.
+#[derive(Debug)]
+pub struct Scheduler {
+    workers: Vec<Worker>,
+    threads: Mutex<Vec<JoinHandle<()>>>,
+    stopping: Arc<AtomicBool>,
+}
+
+impl Scheduler {
+    pub fn new(workers: usize) -> std::io::Result<Self> {
+        let stopping = Arc::new(AtomicBool::new(false));
+        let mut ws = Vec::new();
+        let mut threads = Vec::new();
+        for i in 0..workers.max(1) {
+            let (tx, rx) = channel();
+            let load = Arc::new(AtomicUsize::new(0));
+            let l = load.clone();
+            let stop = stopping.clone();
+            threads.push(
+                std::thread::Builder::new().name(format!("usm-worker-{i}")).spawn(move || run_worker(rx, l, stop))?,
+            );
+            ws.push(Worker { tx, load });
+        }
+        Ok(Self { workers: ws, threads: Mutex::new(threads), stopping })
+    }
+
+    /// The least loaded worker, for a new simulation.
+    pub fn pick_worker(&self) -> usize {
+        self.workers.iter().enumerate().min_by_key(|(_, w)| w.load.load(Ordering::Relaxed)).map_or(0, |(i, _)| i)
+    }
+
+    pub fn schedule(&self, entry: Arc<Entry>) {
+        if let Some(w) = self.workers.get(entry.worker) {
+            let _ = w.tx.send(Msg::Schedule(entry));
+        }
+    }
+
+    /// Stop every worker after its current step; wait at most `timeout`.
+    pub fn stop(&self, timeout: Duration) {
+        self.stopping.store(true, Ordering::Release);
+        for w in &self.workers {
+            let _ = w.tx.send(Msg::Stop);
+        }
+        let deadline = Instant::now() + timeout;
+        let threads = std::mem::take(&mut *self.threads.lock());
+        for t in threads {
+            while !t.is_finished() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            if t.is_finished() {
+                let _ = t.join();
+            } else {
+                tracing::warn!("a scheduler worker did not stop in time");
+            }
+        }
+    }
+}
+
+fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBool>) {
+    let mut heap: BinaryHeap<Due> = BinaryHeap::new();
+    let mut seq = 0u64;
+    let mut push = |heap: &mut BinaryHeap<Due>, deadline: Instant, entry: Arc<Entry>| {
+        seq += 1;
+        heap.push(Due { deadline, seq, entry });
+    };
+    loop {
+        // Drain the inbox without blocking when work is due; otherwise sleep on it until
+        // the earliest deadline.
+        let now = Instant::now();
+        let msg = match heap.peek() {
+            Some(d) if d.deadline <= now => match rx.try_recv() {
+                Ok(m) => Some(m),
+                Err(TryRecvError::Empty) => None,
+                Err(TryRecvError::Disconnected) => return,
+            },
+            Some(d) => match rx.recv_timeout(d.deadline - now) {
+                Ok(m) => Some(m),
+                Err(RecvTimeoutError::Timeout) => None,
+                Err(RecvTimeoutError::Disconnected) => return,
+            },
+            None => match rx.recv_timeout(Duration::from_millis(200)) {
+                Ok(m) => Some(m),
+                Err(RecvTimeoutError::Timeout) => None,
+                Err(RecvTimeoutError::Disconnected) => return,
+            },
+        };
+        match msg {
+            Some(Msg::Stop) => return,
+            Some(Msg::Schedule(e)) => {
+                load.fetch_add(1, Ordering::Relaxed);
+                e.hosted.lock().restart_rtf_window(Instant::now());
+                push(&mut heap, Instant::now(), e);
+                continue;
+            }
+            None => {}
+        }
+        if stopping.load(Ordering::Acquire) {
+            return;
+        }
+        let now = Instant::now();
+        let Some(top) = heap.peek() else { continue };
+        if top.deadline > now {
+            continue;
+        }
+        let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
+        match tick(&entry, deadline) {
+            Some(next) => push(&mut heap, next, entry),
+            None => {
+                load.fetch_sub(1, Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+/// One step of a scheduled simulation; returns its next deadline, or None when it leaves
+/// the queue (deleted, paused, faulted, lockstep).
+fn tick(entry: &Arc<Entry>, deadline: Instant) -> Option<Instant> {
+    if entry.deleted.load(Ordering::Acquire) {
+        return None;
+    }
+    let mut h = entry.hosted.lock();
+    if !h.is_scheduled() {
+        entry.queued.store(false, Ordering::Release);
+        return None;
+    }
+    let period = h.period();
+    let start = Instant::now();
+    let out = h.step(start);
+    let fast = h.clock == ClockMode::Fast;
+    let done = Instant::now();
+    let next = if fast {
+        done
+    } else {
+        if done > deadline + period {
+            h.late_steps += 1;
+        }
+        let next = deadline + period;
+        if done > next + Duration::from_secs(1) {
+            // Far behind (machine overloaded, process stopped): do not burst to catch up.
+            done
+        } else {
+            next
+        }
+    };
+    let keep = h.is_scheduled();
+    if !keep {
+        entry.queued.store(false, Ordering::Release);
+    }
+    drop(h);
+    entry.publish(out);
+    keep.then_some(next)
+}

@@ -1,0 +1,83 @@
+//! `usmd serve`: one entry point `run(config, shutdown)`. The binary passes SIGINT/SIGTERM,
+//! tests pass a oneshot. Order on shutdown: stop accepting HTTP, stop the scheduler after
+//! the current steps, drop the simulations (their liveliness tokens go), close Zenoh.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+
+use crate::api::{router, ApiState};
+use crate::config::ServeConfig;
+use crate::registry::Registry;
+use crate::scheduler::Scheduler;
+
+/// The paper's four cases, started by `--demo`.
+pub const DEMO_SCENARIOS: [(&str, &str); 4] = [
+    ("paper-case-1", include_str!("../../scenarios/paper-case-1.json")),
+    ("paper-case-2", include_str!("../../scenarios/paper-case-2.json")),
+    ("paper-case-3", include_str!("../../scenarios/paper-case-3.json")),
+    ("paper-case-4", include_str!("../../scenarios/paper-case-4.json")),
+];
+
+pub async fn run(
+    config: ServeConfig,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let zc = config.zenoh()?;
+    let session = zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    let scheduler = Scheduler::new(config.workers).context("starting the scheduler")?;
+    let registry = Arc::new(Registry::new(config.server_id.clone(), config.limits, session.clone(), scheduler));
+    let bus = crate::bus::declare(&registry)?;
+    let listener =
+        tokio::net::TcpListener::bind(config.http).await.with_context(|| format!("binding {}", config.http))?;
+    let http_addr = listener.local_addr()?;
+    tracing::info!(server = %config.server_id, http = %http_addr, zenoh = ?config.zenoh_listen, "usmd serving");
+    // One line on stdout that tests and scripts can wait for.
+    println!("usmd serving http://{http_addr} server_id={}", config.server_id);
+    if config.demo {
+        for (name, json) in DEMO_SCENARIOS {
+            let reg = registry.clone();
+            match tokio::task::spawn_blocking(move || reg.create(json)).await {
+                Ok(Ok(e)) => tracing::info!(sim = %e.id, "demo {name}"),
+                Ok(Err(e)) => tracing::error!("demo {name}: {e}"),
+                Err(e) => tracing::error!("demo {name}: {e}"),
+            }
+        }
+    }
+    let app = router(ApiState { registry: registry.clone(), api_token: config.api_token.clone() });
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await.context("http server")?;
+    tracing::info!("shutting down");
+    let timeout = Duration::from_secs_f64(config.shutdown_timeout_s);
+    let reg = registry.clone();
+    tokio::task::spawn_blocking(move || reg.scheduler.stop(timeout)).await.ok();
+    registry.clear();
+    drop(bus);
+    drop(registry);
+    if tokio::time::timeout(timeout, session.close()).await.is_err() {
+        tracing::warn!("zenoh session did not close in time");
+    }
+    Ok(())
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = term => {},
+    }
+}
