@@ -17,7 +17,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Serve simulations over Zenoh and REST until SIGINT/SIGTERM.
-    Serve(usm_server::config::ServeArgs),
+    Serve(Box<usm_server::config::ServeArgs>),
     /// Run one scenario as a batch job and print a summary.
     Run {
         /// The scenario file (JSON, docs/scenario.md).
@@ -46,7 +46,7 @@ fn main() -> anyhow::Result<()> {
                 .with_writer(std::io::stderr)
                 .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
                 .init();
-            let config = usm_server::config::ServeConfig::resolve(args)?;
+            let config = usm_server::config::ServeConfig::resolve(*args)?;
             let rt = tokio::runtime::Builder::new_multi_thread().enable_all().worker_threads(2).build()?;
             rt.block_on(usm_server::serve::run(config, usm_server::serve::signal()))?;
             // Zenoh's runtime threads may linger; everything is flushed and closed by now.
