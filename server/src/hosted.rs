@@ -85,6 +85,8 @@ pub struct Hosted {
     last_command: Option<Instant>,
     watchdog: Duration,
     watchdog_tripped: bool,
+    /// Whether the trip was announced (not before the first command ever).
+    watchdog_announced: bool,
     /// Setpoints latched when the watchdog tripped: the joints are held where they were.
     safe_setpoints: Vec<f64>,
     /// The actuation applied by the last step (for the state message).
@@ -131,6 +133,7 @@ impl Hosted {
             wrench: None,
             last_command: None,
             watchdog_tripped: false,
+            watchdog_announced: false,
             safe_setpoints: vec![0.0; n - 1],
             applied,
             publish_phase: 1.0,
@@ -198,7 +201,9 @@ impl Hosted {
                 let mut out = StepOutput::default();
                 if self.watchdog_tripped {
                     self.watchdog_tripped = false;
-                    out.events.push(self.event(EventKind::Watchdog, "client commands resumed", key));
+                    if std::mem::take(&mut self.watchdog_announced) {
+                        out.events.push(self.event(EventKind::Watchdog, "client commands resumed", key));
+                    }
                 }
                 if self.clock == ClockMode::Lockstep && self.status == Status::Running {
                     let step = self.step(Instant::now());
@@ -283,6 +288,7 @@ impl Hosted {
             self.watchdog_tripped = true;
             self.safe_setpoints = self.sim.state().joint_angles().collect();
             if self.last_command.is_some() {
+                self.watchdog_announced = true;
                 event = Some(self.event(
                     EventKind::Watchdog,
                     format!(
@@ -421,6 +427,7 @@ impl Hosted {
         self.wrench = None;
         self.last_command = None;
         self.watchdog_tripped = false;
+        self.watchdog_announced = false;
         if self.status == Status::Faulted {
             self.status = Status::Running;
             self.fault = None;

@@ -1,0 +1,392 @@
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+//! End-to-end: real `usmd serve` processes on loopback, driven over HTTP and Zenoh.
+
+mod harness;
+
+use std::time::{Duration, Instant};
+
+use harness::*;
+use serde_json::json;
+use usm_proto::v1::{self, ControlAction, EventKind, SimStatus};
+use zenoh::Wait;
+
+const T: Duration = Duration::from_secs(10);
+
+fn ctl(action: ControlAction) -> v1::ControlRequest {
+    v1::ControlRequest { action: action as i32, ..Default::default() }
+}
+
+#[test]
+fn lifecycle_over_rest_and_zenoh() {
+    let server = Server::start("life", &[]);
+    let z = client(&[&server.zenoh]);
+    let id = server.create(&scenario_text("paper-case-1.json"));
+    let v = server.sim(&id);
+    assert_eq!(v["keys"]["state"], format!("usm/v1/sims/{id}/state"));
+    assert_eq!(v["mode"], "server");
+
+    // Discovery through liveliness.
+    assert!(eventually(T, || live_sims(&z).contains(&id)), "sim {id} not discovered");
+
+    // State at publish_hz (50 Hz) with increasing steps.
+    let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{id}/state"));
+    states.next(T);
+    states.drain();
+    let t0 = Instant::now();
+    let mut got = Vec::new();
+    while t0.elapsed() < Duration::from_secs(2) {
+        if let Ok((_, s)) = states.rx.recv_timeout(Duration::from_millis(100)) {
+            got.push(s);
+        }
+    }
+    let rate = got.len() as f64 / 2.0;
+    assert!((40.0..=60.0).contains(&rate), "state rate {rate} Hz");
+    assert!(got.windows(2).all(|w| w[1].step > w[0].step), "steps must increase");
+    assert!(got.windows(2).all(|w| w[1].step - w[0].step == 2), "100 Hz steps, 50 Hz publication");
+    let last = got.last().unwrap();
+    assert_eq!(last.sim_id, id);
+    assert_eq!(last.psi.len(), 16);
+    assert_eq!(last.joint_angles.len(), 15);
+    assert_eq!(last.effector_forces.len(), 3);
+    assert_eq!(last.joint_torques.len(), 15);
+    assert_eq!(last.status, SimStatus::Running as i32);
+    assert!(last.wrench_requested.is_some() && last.wrench_achieved.is_some());
+
+    // Pause (REST): the step stops.
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/pause"), None);
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["status"], "paused");
+    let paused_at = v["step"].as_u64().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(server.sim(&id)["step"].as_u64().unwrap(), paused_at);
+    // Step 5 (REST).
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/step"), Some(r#"{"steps": 5}"#));
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["step"].as_u64().unwrap(), paused_at + 5);
+    // Step through the Zenoh control queryable.
+    let reply =
+        control(&z, &id, v1::ControlRequest { action: ControlAction::Step as i32, steps: 3, ..Default::default() });
+    assert!(reply.ok, "{}", reply.error);
+    assert_eq!(reply.info.unwrap().step, paused_at + 8);
+    // Resume (Zenoh): it runs again.
+    let reply = control(&z, &id, ctl(ControlAction::Resume));
+    assert!(reply.ok);
+    assert!(eventually(T, || server.sim(&id)["step"].as_u64().unwrap() > paused_at + 20));
+    // Info queryable.
+    let replies = get_one(&z, &format!("usm/v1/sims/{id}/info"));
+    let info: v1::SimInfo = usm_proto::decode("SimInfo", &replies).unwrap();
+    assert_eq!(info.links, 16);
+    assert!(info.scenario_json.contains("paper-case-1"));
+    // Reset: back to step 0, published.
+    let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/reset"), None);
+    assert_eq!(s, 200, "{v}");
+    assert!(v["step"].as_u64().unwrap() < 10);
+    events.wait_for(T, |e| e.kind == EventKind::Reset as i32);
+    // Real-time factor.
+    let (s, v) =
+        server.request("POST", &format!("/v1/sims/{id}/real_time_factor"), Some(r#"{"real_time_factor": 2.0}"#));
+    assert_eq!(s, 200, "{v}");
+    assert_eq!(v["real_time_factor"], 2.0);
+    // Delete: gone from REST and from liveliness.
+    let (s, _) = server.request("DELETE", &format!("/v1/sims/{id}"), None);
+    assert_eq!(s, 204);
+    let (s, v) = server.request("GET", &format!("/v1/sims/{id}"), None);
+    assert_eq!(s, 404, "{v}");
+    assert!(eventually(T, || !live_sims(&z).contains(&id)), "liveliness token still there");
+    // Service endpoints.
+    let (s, v) = server.request("GET", "/healthz", None);
+    assert_eq!((s, v["status"].as_str()), (200, Some("ok")));
+    let (s, v) = server.request("GET", "/v1/openapi.json", None);
+    assert_eq!(s, 200);
+    assert!(v["openapi"].as_str().unwrap().starts_with('3'));
+    assert!(v["paths"]["/v1/sims"].is_object());
+}
+
+fn lockstep_direct_run(server: &Server, z: &zenoh::Session, steps: usize) -> Vec<v1::State> {
+    let id = server.create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})));
+    let states: Sub<v1::State> = Sub::new(z, &format!("usm/v1/sims/{id}/state"));
+    std::thread::sleep(Duration::from_millis(300));
+    let mut out = Vec::new();
+    for k in 0..steps {
+        let f = if k < steps / 2 { vec![2.0, 0.3, -0.2] } else { vec![1.0, -0.3, 0.2] };
+        put(z, &format!("usm/v1/sims/{id}/cmd/effectors"), &v1::EffectorCommand { forces: f });
+        if k % 10 == 0 {
+            let q = vec![0.01 * k as f64; 15];
+            put(
+                z,
+                &format!("usm/v1/sims/{id}/cmd/joints"),
+                &v1::JointCommand { kind: v1::JointCommandKind::Setpoints as i32, values: q },
+            );
+        }
+        // Each command takes exactly one step: wait for its state before the next.
+        let s = states.wait_for(T, |s| s.step as usize > out.len());
+        out.push(s);
+        if k % 10 == 0 {
+            out.push(states.wait_for(T, |s| s.step as usize > out.len()));
+        }
+    }
+    out
+}
+
+#[test]
+fn direct_mode_commands_move_the_robot_and_lockstep_is_bit_identical() {
+    let server = Server::start("lock", &[]);
+    let z = client(&[&server.zenoh]);
+    let a = lockstep_direct_run(&server, &z, 60);
+    let b = lockstep_direct_run(&server, &z, 60);
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.step, y.step);
+        let bits = |s: &v1::State| s.psi.iter().chain(&s.psi_dot).map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(x), bits(y), "step {}", x.step);
+        assert_eq!(x.p_cm, y.p_cm);
+    }
+    // The tail thruster pushed the robot forward: v_x grew from 0.
+    let last = a.last().unwrap();
+    assert!(last.p_cm_dot.unwrap().x > 0.01, "{:?}", last.p_cm_dot);
+    assert!(last.joint_angles.iter().all(|q| *q > 0.0), "joint setpoints were tracked: {:?}", last.joint_angles);
+}
+
+#[test]
+fn server_mode_lockstep_matches_usmd_run_csv() {
+    let server = Server::start("csv", &[]);
+    let z = client(&[&server.zenoh]);
+    let scenario = scenario_with("paper-case-1.json", json!({"clock": "lockstep"}));
+    let id = server.create(&scenario);
+    let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{id}/state"));
+    std::thread::sleep(Duration::from_millis(300));
+    let steps = 150;
+    let reply =
+        control(&z, &id, v1::ControlRequest { action: ControlAction::Step as i32, steps, ..Default::default() });
+    assert!(reply.ok, "{}", reply.error);
+    let mut got = Vec::new();
+    while got.len() < steps as usize {
+        let s = states.next(T);
+        if s.step >= 1 {
+            got.push(s);
+        }
+    }
+    // The batch runner on the same scenario (without the server-only fields).
+    let batch = usm_core::Scenario::from_json(&scenario_text("paper-case-1.json")).unwrap();
+    let mut csv = Vec::new();
+    usm_server::batch::run(&batch, Some(f64::from(steps) / 100.0), Some(&mut csv), false).unwrap();
+    let text = String::from_utf8(csv).unwrap();
+    let rows: Vec<Vec<f64>> =
+        text.lines().skip(1).map(|l| l.split(',').map(|x| x.parse().unwrap()).collect()).collect();
+    for s in &got {
+        let row = &rows[s.step as usize];
+        let mut ours =
+            vec![s.time_s, s.p_cm.unwrap().x, s.p_cm.unwrap().y, s.p_cm_dot.unwrap().x, s.p_cm_dot.unwrap().y];
+        ours.extend(&s.psi);
+        ours.extend(&s.psi_dot);
+        ours.extend(&s.effector_forces);
+        ours.extend(&s.joint_torques);
+        ours.push(s.cross_track);
+        ours.push(s.heading_ref);
+        assert_eq!(ours.len(), row.len());
+        for (i, (a, b)) in ours.iter().zip(row).enumerate() {
+            assert_eq!(a.to_bits(), b.to_bits(), "step {} column {i}: {a} vs {b}", s.step);
+        }
+    }
+}
+
+#[test]
+fn bad_input_gets_clear_errors_and_the_rest_keeps_running() {
+    let server = Server::start("bad", &["--max-body-bytes", "20000", "--max-sims", "4"]);
+    let z = client(&[&server.zenoh]);
+    let good = server.create(&scenario_text("paper-case-3.json"));
+
+    // HTTP.
+    let (s, v) = server.request("POST", "/v1/sims", Some("{ not json"));
+    assert_eq!(s, 400, "{v}");
+    assert_eq!(v["status"], 400);
+    let (s, v) =
+        server.request("POST", "/v1/sims", Some(&scenario_with("paper-case-1.json", json!({"colour": "red"}))));
+    assert_eq!(s, 400, "{v}");
+    assert_eq!(v["field"], "colour");
+    let mut bad: serde_json::Value = serde_json::from_str(&scenario_text("paper-case-1.json")).unwrap();
+    bad["effectors"][2]["link"] = json!(17);
+    let (s, v) = server.request("POST", "/v1/sims", Some(&bad.to_string()));
+    assert_eq!(s, 422, "{v}");
+    assert_eq!(v["field"], "effectors[2].link");
+    assert!(v["detail"].as_str().unwrap().contains("out of range"));
+    bad["effectors"][2]["link"] = json!(14);
+    bad["links"]["mass"] = json!(-1.0);
+    let (s, v) = server.request("POST", "/v1/sims", Some(&bad.to_string()));
+    assert_eq!((s, v["field"].as_str()), (422, Some("links.mass")), "{v}");
+    let (s, v) = server.request("GET", "/v1/sims/nope-1", None);
+    assert_eq!(s, 404, "{v}");
+    let (s, v) = server.request("POST", "/v1/sims/nope-1/pause", None);
+    assert_eq!(s, 404, "{v}");
+    let big = format!("{{\"name\": \"{}\"}}", "x".repeat(30000));
+    let (s, v) = server.request("POST", "/v1/sims", Some(&big));
+    assert_eq!(s, 413, "{v}");
+    assert_eq!(v["limit"], "20000 bytes");
+    let (s, v) = server.request("PATCH", "/v1/sims", Some("{}"));
+    assert_eq!(s, 405, "{v}");
+    assert_eq!(v["status"], 405);
+    let mut many = bad.clone();
+    many["links"]["mass"] = json!(0.6597);
+    many["links"]["count"] = json!(1000);
+    many["control"]["guidance"]["lookahead"] = json!(140.0);
+    let (s, v) = server.request("POST", "/v1/sims", Some(&many.to_string()));
+    assert_eq!(s, 422, "{v}");
+    assert_eq!(v["field"], "links.count");
+    assert!(v["limit"].is_string());
+    // Simulation limit (4): 1 exists, 3 more fit, the 5th is refused.
+    let direct =
+        server.create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "watchdog_timeout": 100.0})));
+    let extra1 = server.create(&scenario_text("paper-case-2.json"));
+    server.create(&scenario_text("paper-case-4.json"));
+    let (s, v) = server.request("POST", "/v1/sims", Some(&scenario_text("paper-case-1.json")));
+    assert_eq!(s, 429, "{v}");
+    assert_eq!(v["limit"], "4");
+    server.request("DELETE", &format!("/v1/sims/{extra1}"), None);
+
+    // Bus: each bad command gets a rejection event that says why, and is counted.
+    let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{direct}/events"));
+    std::thread::sleep(Duration::from_millis(300));
+    let key = format!("usm/v1/sims/{direct}/cmd/effectors");
+    put(&z, &key, &v1::EffectorCommand { forces: vec![1.0, 2.0] });
+    let e = events.wait_for(T, |e| e.kind == EventKind::CommandRejected as i32);
+    assert!(e.message.contains("got 2 values, expected 3"), "{}", e.message);
+    assert_eq!(e.key, key);
+    put(&z, &key, &v1::EffectorCommand { forces: vec![1.0, f64::NAN, 0.0] });
+    let e = events.wait_for(T, |e| e.kind == EventKind::CommandRejected as i32);
+    assert!(e.message.contains("forces[1]") && e.message.contains("not a finite number"), "{}", e.message);
+    z.put(&key, vec![0xff, 0xff, 0xff]).wait().unwrap();
+    let e = events.wait_for(T, |e| e.kind == EventKind::CommandRejected as i32);
+    assert!(e.message.contains("undecodable"), "{}", e.message);
+    put(&z, &format!("usm/v1/sims/{direct}/cmd/joints"), &v1::JointCommand { kind: 1, values: vec![0.0; 3] });
+    let e = events.wait_for(T, |e| e.kind == EventKind::CommandRejected as i32);
+    assert!(e.message.contains("expected 15"), "{}", e.message);
+    put(
+        &z,
+        &format!("usm/v1/sims/{direct}/cmd/wrench"),
+        &v1::WrenchCommand { wrench: Some(v1::Wrench { fx: 1.0, fy: 0.0, mz: 0.0 }) },
+    );
+    let e = events.wait_for(T, |e| e.kind == EventKind::CommandRejected as i32);
+    assert!(e.message.contains("wrench mode"), "{}", e.message);
+    assert!(eventually(T, || server.sim(&direct)["commands_rejected"].as_u64() == Some(5)));
+    // Unknown simulation of this server.
+    let ghost: Sub<v1::Event> = Sub::new(&z, "usm/v1/sims/bad-999/events");
+    std::thread::sleep(Duration::from_millis(200));
+    put(&z, "usm/v1/sims/bad-999/cmd/effectors", &v1::EffectorCommand { forces: vec![1.0] });
+    let e = ghost.next(T);
+    assert!(e.message.contains("no simulation"), "{}", e.message);
+    // A valid command after all that still works.
+    put(&z, &key, &v1::EffectorCommand { forces: vec![3.0, 0.0, 0.0] });
+
+    // A diverging simulation faults alone: absurd joint torques blow it up.
+    put(
+        &z,
+        &format!("usm/v1/sims/{direct}/cmd/joints"),
+        &v1::JointCommand { kind: v1::JointCommandKind::Torques as i32, values: vec![1e300; 15] },
+    );
+    events.wait_for(T, |e| e.kind == EventKind::Fault as i32);
+    assert!(eventually(T, || server.sim(&direct)["status"] == "faulted"));
+    assert!(
+        server.sim(&direct)["fault"].as_str().unwrap().contains("diverged")
+            || server.sim(&direct)["fault"].as_str().unwrap().contains("singular")
+    );
+    // The other simulation is untouched and still stepping.
+    let before = server.sim(&good)["step"].as_u64().unwrap();
+    assert!(eventually(T, || server.sim(&good)["step"].as_u64().unwrap() > before + 20));
+    assert_eq!(server.sim(&good)["status"], "running");
+    // Reset brings the faulted one back.
+    let (s, v) = server.request("POST", &format!("/v1/sims/{direct}/reset"), None);
+    assert_eq!((s, v["status"].as_str()), (200, Some("running")), "{v}");
+}
+
+#[test]
+fn watchdog_holds_safe_commands_when_the_client_goes_silent() {
+    let server = Server::start("dog", &[]);
+    let z = client(&[&server.zenoh]);
+    let id = server.create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "watchdog_timeout": 0.2})));
+    let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
+    let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{id}/state"));
+    std::thread::sleep(Duration::from_millis(300));
+    let key = format!("usm/v1/sims/{id}/cmd/effectors");
+    put(&z, &key, &v1::EffectorCommand { forces: vec![2.0, 0.0, 0.0] });
+    let s = states.wait_for(T, |s| s.effector_forces.first() == Some(&2.0));
+    assert_eq!(s.effector_forces, vec![2.0, 0.0, 0.0]);
+    let e = events.wait_for(Duration::from_secs(3), |e| e.kind == EventKind::Watchdog as i32);
+    assert!(e.message.contains("holding zero forces"), "{}", e.message);
+    let s = states.wait_for(T, |s| s.effector_forces.iter().all(|f| *f == 0.0));
+    assert!(s.step > 0);
+    put(&z, &key, &v1::EffectorCommand { forces: vec![1.0, 0.0, 0.0] });
+    let e = events.wait_for(T, |e| e.kind == EventKind::Watchdog as i32);
+    assert!(e.message.contains("resumed"), "{}", e.message);
+}
+
+#[test]
+fn two_connected_servers_are_seen_by_one_client() {
+    let a = Server::start("alpha", &[]);
+    let b = Server::start("beta", &["--zenoh-connect", &a.zenoh]);
+    let ia = a.create(&scenario_text("paper-case-1.json"));
+    let ib = b.create(&scenario_text("paper-case-2.json"));
+    // The client connects to A only.
+    let z = client(&[&a.zenoh]);
+    assert!(eventually(T, || {
+        let live = live_sims(&z);
+        live.contains(&ia) && live.contains(&ib)
+    }));
+    // B's simulation answers its info query and streams its state through A.
+    let payload = get_one(&z, &format!("usm/v1/sims/{ib}/info"));
+    let info: v1::SimInfo = usm_proto::decode("SimInfo", &payload).unwrap();
+    assert_eq!(info.server_id, "beta");
+    let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{ib}/state"));
+    assert_eq!(states.next(T).sim_id, ib);
+    // The servers see each other.
+    let servers = z.liveliness().get("usm/v1/servers/*").timeout(T).wait().unwrap();
+    let mut names = Vec::new();
+    while let Ok(Some(r)) = servers.recv_timeout(Duration::from_secs(6)) {
+        if let Ok(s) = r.result() {
+            names.push(s.key_expr().as_str().to_owned());
+        }
+    }
+    assert!(
+        names.contains(&"usm/v1/servers/alpha".to_owned()) && names.contains(&"usm/v1/servers/beta".to_owned()),
+        "{names:?}"
+    );
+}
+
+#[test]
+fn api_token_protects_mutating_endpoints() {
+    let server = Server::start("auth", &["--api-token", "s3cret"]);
+    let (s, v) = server.request("POST", "/v1/sims", Some(&scenario_text("paper-case-1.json")));
+    assert_eq!(s, 401, "{v}");
+    let (s, v) = server.request_with(
+        "POST",
+        "/v1/sims",
+        Some(&scenario_text("paper-case-1.json")),
+        &[("authorization", "Bearer wrong")],
+    );
+    assert_eq!(s, 401, "{v}");
+    let (s, v) = server.request_with(
+        "POST",
+        "/v1/sims",
+        Some(&scenario_text("paper-case-1.json")),
+        &[("authorization", "Bearer s3cret")],
+    );
+    assert_eq!(s, 201, "{v}");
+    let (s, _) = server.request("GET", "/v1/sims", None);
+    assert_eq!(s, 200);
+}
+
+#[test]
+fn sigterm_under_load_exits_cleanly() {
+    let mut server = Server::start("term", &["--demo"]);
+    for _ in 0..30 {
+        server.create(&scenario_with("paper-case-1.json", json!({"clock": "fast"})));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let (s, v) = server.request("GET", "/v1/sims", None);
+    assert_eq!(s, 200);
+    assert_eq!(v["sims"].as_array().unwrap().len(), 34);
+    let t = Instant::now();
+    let status = server.terminate();
+    assert!(status.success(), "exit status {status:?}");
+    assert!(t.elapsed() < Duration::from_secs(10), "took {:?}", t.elapsed());
+}
