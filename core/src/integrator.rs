@@ -112,6 +112,14 @@ impl Integrator {
         joints: &JointDrive,
     ) -> Result<(), SingularChain> {
         let (kp, kd) = joints.servo_gains();
+        // W = I - h gamma J is factored once per call, at the configuration of its start: a
+        // W-method keeps its order for any J, and the mass matrix changes little in 10 ms.
+        let hg = h_s * GAMMA;
+        let spring = hg * kd + hg * hg * kp;
+        if spring > 0.0 {
+            self.dynamics.frames.update_axes(&y[..self.n]);
+            self.stiff.factor_with_spring(model, &self.dynamics.frames, spring)?;
+        }
         for k in 0..substeps {
             let t = t0_s + f64::from(k) * h_s;
             self.substep(model, y, t, h_s, kp, kd, effector_forces_n, joints)?;
@@ -136,11 +144,6 @@ impl Integrator {
         let hg = h * GAMMA;
         let spring = hg * kd + hg * hg * kp;
         self.y0.copy_from_slice(y);
-        // W = I - h gamma J, factored once for the configuration at the start of the step.
-        if spring > 0.0 {
-            self.dynamics.frames.update_axes(&self.y0[..n]);
-            self.stiff.factor_with_spring(model, &self.dynamics.frames, spring)?;
-        }
         for i in 0..4 {
             // Y_i = y0 + sum_j a_ij U_j
             self.stage.copy_from_slice(&self.y0);

@@ -107,9 +107,23 @@ fn unknown_fields_and_wrong_types_are_rejected_with_their_path() {
     assert!(e.reason().contains("unknown field `ki`"), "{e}");
 
     let mut v = case1();
-    v["mode"] = json!("server");
+    v["recording_path"] = json!("/tmp/x");
     let e = err_of(&v);
-    assert!(e.reason().contains("unknown field `mode`"), "{e}");
+    assert!(e.reason().contains("unknown field `recording_path`"), "{e}");
+
+    // The hosting fields are known, and checked.
+    let mut v = case1();
+    v["mode"] = json!("sideways");
+    let e = err_of(&v);
+    assert_eq!(e.field(), "mode", "{e}");
+    let mut v = case1();
+    v["real_time_factor"] = json!(0.0);
+    assert_eq!(err_of(&v).field(), "real_time_factor");
+    let mut v = case1();
+    v["effectors"] = json!([{"link": 1, "angle": 0.0}]);
+    v["control"] = json!({});
+    v["mode"] = json!("wrench");
+    assert_eq!(err_of(&v).field(), "mode");
 
     let mut v = case1();
     v["links"]["count"] = json!("sixteen");

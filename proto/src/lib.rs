@@ -75,6 +75,7 @@ pub fn state_message(
     sim_id: &str,
     sim: &usm_core::Simulation,
     actuation: &usm_core::Actuation,
+    wrench_achieved: [f64; 3],
     status: v1::SimStatus,
     publish_time_ns: i64,
 ) -> v1::State {
@@ -92,7 +93,7 @@ pub fn state_message(
         effector_forces: actuation.effector_forces_n.clone(),
         joint_torques: sim.joint_torques(actuation),
         wrench_requested: Some(c.wrench_requested.into()),
-        wrench_achieved: Some(sim.achieved_wrench(&actuation.effector_forces_n).into()),
+        wrench_achieved: Some(wrench_achieved.into()),
         cross_track: c.guidance.cross_track_m,
         heading_ref: c.guidance.heading_ref_rad,
         status: status as i32,

@@ -12,6 +12,9 @@ use usm_core::{Scenario, Simulation, State};
 use usm_proto::v1::{self, EventKind, SimStatus};
 use usm_proto::{check_values, decode, CommandError};
 
+/// Shortest span over which a real-time factor is reported [s].
+pub const RTF_MIN_SPAN_S: f64 = 1.0;
+
 /// Default watchdog timeout of `wrench` and `direct` simulations [s].
 pub const DEFAULT_WATCHDOG_S: f64 = 0.5;
 
@@ -98,6 +101,8 @@ pub struct Hosted {
     pub steps_taken: u64,
     /// (wall, sim time) at the start of the current measurement window.
     rtf_window: (Instant, f64),
+    /// Start a new window at the next step completion (so that it spans whole periods).
+    rtf_restart: bool,
     pub measured_rtf: f64,
 }
 
@@ -141,6 +146,7 @@ impl Hosted {
             late_steps: 0,
             steps_taken: 0,
             rtf_window: (Instant::now(), 0.0),
+            rtf_restart: true,
             measured_rtf: 0.0,
         })
     }
@@ -182,15 +188,15 @@ impl Hosted {
 
     /// The current state as a message (for `info`, replies and forced publications).
     pub fn state_message(&self) -> v1::State {
-        usm_proto::state_message(&self.id, &self.sim, &self.next_actuation_preview(), self.wire_status(), now_ns())
-    }
-
-    fn next_actuation_preview(&self) -> Actuation {
-        if self.mode == RunMode::Server {
-            self.sim.control().actuation.clone()
+        // Server mode shows the command held from this state on (as the CSV does), whose
+        // achieved wrench the stack already computed; other modes show the last applied one.
+        let (actuation, achieved) = if self.mode == RunMode::Server {
+            let c = self.sim.control();
+            (&c.actuation, c.wrench_achieved)
         } else {
-            self.applied.clone()
-        }
+            (&self.applied, self.sim.achieved_wrench(&self.applied.effector_forces_n))
+        };
+        usm_proto::state_message(&self.id, &self.sim, actuation, achieved, self.wire_status(), now_ns())
     }
 
     /// Decode, check and hold a client command. In lockstep, the command also takes a step.
@@ -355,9 +361,7 @@ impl Hosted {
             return out;
         }
         let result = if self.mode == RunMode::Server {
-            let r = self.sim.step();
-            self.applied = self.sim.control().actuation.clone();
-            r
+            self.sim.step()
         } else {
             let (actuation, event) = self.client_actuation(now);
             out.events.extend(event);
@@ -386,17 +390,24 @@ impl Hosted {
     }
 
     fn update_rtf(&mut self, now: Instant) {
+        // Since the last (re)start, resume, reset or rate change: both ends are step
+        // completions, so the simulated time is an exact number of steps and the error is one
+        // step's wake-up jitter over the whole span, which shrinks as the run goes on.
+        if std::mem::take(&mut self.rtf_restart) {
+            self.rtf_window = (now, self.sim.time_s());
+            return;
+        }
         let (t0, sim0) = self.rtf_window;
         let wall = now.duration_since(t0).as_secs_f64();
-        if wall >= 1.0 {
+        if wall >= RTF_MIN_SPAN_S {
             self.measured_rtf = (self.sim.time_s() - sim0) / wall;
-            self.rtf_window = (now, self.sim.time_s());
         }
     }
 
     /// Restart the measurement window (after a pause or a rate change).
     pub fn restart_rtf_window(&mut self, now: Instant) {
         self.rtf_window = (now, self.sim.time_s());
+        self.rtf_restart = true;
     }
 
     pub fn pause(&mut self) -> Option<v1::Event> {

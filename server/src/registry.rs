@@ -168,6 +168,7 @@ impl Registry {
         let id = format!("{}-{n}", self.server_id);
         let hosted = Hosted::new(id.clone(), scenario)?;
         let bus = |e: zenoh::Error| RegistryError::Bus(e.to_string());
+        // Not express: at hundreds of simulations, batching is what keeps the bus cheap.
         let state_pub = self.session.declare_publisher(keys::state(&id)).wait().map_err(bus)?;
         let events_pub = self.session.declare_publisher(keys::events(&id)).wait().map_err(bus)?;
         let token = self.session.liveliness().declare_token(keys::sim_root(&id)).wait().map_err(bus)?;

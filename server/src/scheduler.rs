@@ -21,6 +21,12 @@ use usm_core::scenario::ClockMode;
 
 use crate::registry::Entry;
 
+/// Simulations due within this much of now are stepped now instead of sleeping until their
+/// exact deadline: a few hundred microseconds early changes nothing in the simulated result
+/// and saves one wake-up per step (hundreds of simulations per worker otherwise mean tens of
+/// thousands of futex sleeps per second).
+const COALESCE: Duration = Duration::from_micros(500);
+
 enum Msg {
     Schedule(Arc<Entry>),
     Stop,
@@ -126,7 +132,7 @@ fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBoo
         // the earliest deadline.
         let now = Instant::now();
         let msg = match heap.peek() {
-            Some(d) if d.deadline <= now => match rx.try_recv() {
+            Some(d) if d.deadline <= now + COALESCE => match rx.try_recv() {
                 Ok(m) => Some(m),
                 Err(TryRecvError::Empty) => None,
                 Err(TryRecvError::Disconnected) => return,
@@ -157,7 +163,7 @@ fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBoo
         }
         let now = Instant::now();
         let Some(top) = heap.peek() else { continue };
-        if top.deadline > now {
+        if top.deadline > now + COALESCE {
             continue;
         }
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };

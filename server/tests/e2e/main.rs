@@ -390,3 +390,22 @@ fn sigterm_under_load_exits_cleanly() {
     assert!(status.success(), "exit status {status:?}");
     assert!(t.elapsed() < Duration::from_secs(10), "took {:?}", t.elapsed());
 }
+
+#[test]
+fn a_command_between_two_steps_is_applied_at_the_next_step() {
+    let server = Server::start("next", &[]);
+    let z = client(&[&server.zenoh]);
+    let id = server.create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "watchdog_timeout": 100.0})));
+    let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{id}/state"));
+    std::thread::sleep(Duration::from_millis(300));
+    let (_, v) = server.request("POST", &format!("/v1/sims/{id}/pause"), None);
+    let k = v["step"].as_u64().unwrap();
+    put(&z, &format!("usm/v1/sims/{id}/cmd/effectors"), &v1::EffectorCommand { forces: vec![1.5, -0.5, 0.25] });
+    // The command is held; the very next step applies it.
+    std::thread::sleep(Duration::from_millis(200));
+    states.drain();
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/step"), None);
+    assert_eq!(s, 200, "{v}");
+    let st = states.wait_for(T, |s| s.step == k + 1);
+    assert_eq!(st.effector_forces, vec![1.5, -0.5, 0.25]);
+}

@@ -1,0 +1,165 @@
+//! Load bench of `usmd serve`: N concurrent paper-case simulations at 100 Hz in real time,
+//! each publishing state at 50 Hz; prints the sustained figures, the CPU use, and the
+//! state-publication latency to a subscriber in this (another) process.
+//!
+//! cargo bench -p usm-server --bench load            (N = 100, 200, ..., 600)
+//! USM_BENCH_SIMS=500 cargo bench -p usm-server --bench load
+//!
+//! Everything runs on 127.0.0.1 with ports chosen here; every loop is bounded in time.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use usm_proto::v1;
+use usm_proto::Message;
+use zenoh::Wait;
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    // Fields after the parenthesised command name; utime and stime are 14 and 15.
+    let after = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+struct Figures {
+    sims: usize,
+    state_rate: f64,
+    min_rtf: f64,
+    mean_rtf: f64,
+    late_fraction: f64,
+    cpu_cores: f64,
+    p50_us: f64,
+    p99_us: f64,
+}
+
+fn run(n: usize) -> Figures {
+    let http_port = free_port();
+    let zenoh = format!("tcp/127.0.0.1:{}", free_port());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_usmd"))
+        .args(["serve", "--http", &format!("127.0.0.1:{http_port}"), "--zenoh-listen", &zenoh, "--server-id", "bench"])
+        .args(["--max-sims", "5000"])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(30) {
+        if lines.next().and_then(Result::ok).is_some_and(|l| l.starts_with("usmd serving")) {
+            break;
+        }
+    }
+    let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
+    let base = format!("http://127.0.0.1:{http_port}");
+    let scenario =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/paper-case-1.json")).unwrap();
+    for _ in 0..n {
+        let r =
+            agent.post(format!("{base}/v1/sims")).header("content-type", "application/json").send(&scenario).unwrap();
+        assert_eq!(r.status().as_u16(), 201);
+    }
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{zenoh}\"]")).unwrap();
+    let z = zenoh::open(c).wait().unwrap();
+    let count = Arc::new(AtomicU64::new(0));
+    let latencies: Arc<Mutex<Vec<i64>>> = Arc::new(Mutex::new(Vec::with_capacity(1 << 20)));
+    let (cnt, lat) = (count.clone(), latencies.clone());
+    let _sub = z
+        .declare_subscriber("usm/v1/sims/*/state")
+        .callback(move |s| {
+            let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as i64;
+            if let Ok(m) = v1::State::decode(&*s.payload().to_bytes()) {
+                cnt.fetch_add(1, Ordering::Relaxed);
+                if let Ok(mut l) = lat.try_lock() {
+                    if l.len() < (1 << 20) {
+                        l.push(now - m.publish_time_ns);
+                    }
+                }
+            }
+        })
+        .wait()
+        .unwrap();
+    let sims = |agent: &ureq::Agent| -> serde_json::Value {
+        let mut r = agent.get(format!("{base}/v1/sims")).call().unwrap();
+        serde_json::from_str(&r.body_mut().read_to_string().unwrap()).unwrap()
+    };
+    let late_total = |v: &serde_json::Value| -> (u64, u64) {
+        let a = v["sims"].as_array().unwrap();
+        (a.iter().map(|s| s["late_steps"].as_u64().unwrap()).sum(), a.iter().map(|s| s["step"].as_u64().unwrap()).sum())
+    };
+    // Warm up, then measure over 10 s.
+    std::thread::sleep(Duration::from_secs(4));
+    let v0 = sims(&agent);
+    let (late0, steps0) = late_total(&v0);
+    let cpu0 = cpu_seconds(child.id());
+    count.store(0, Ordering::Relaxed);
+    latencies.lock().unwrap().clear();
+    let t0 = Instant::now();
+    std::thread::sleep(Duration::from_secs(10));
+    let wall = t0.elapsed().as_secs_f64();
+    let received = count.load(Ordering::Relaxed);
+    let cpu1 = cpu_seconds(child.id());
+    let v1 = sims(&agent);
+    let (late1, steps1) = late_total(&v1);
+    let rtfs: Vec<f64> =
+        v1["sims"].as_array().unwrap().iter().map(|s| s["measured_real_time_factor"].as_f64().unwrap()).collect();
+    let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+    let _ = child.wait();
+    let mut l = latencies.lock().unwrap().clone();
+    l.sort_unstable();
+    let pct = |p: f64| if l.is_empty() { f64::NAN } else { l[((l.len() - 1) as f64 * p) as usize] as f64 / 1000.0 };
+    Figures {
+        sims: n,
+        state_rate: received as f64 / wall,
+        min_rtf: rtfs.iter().copied().fold(f64::INFINITY, f64::min),
+        mean_rtf: rtfs.iter().sum::<f64>() / rtfs.len().max(1) as f64,
+        late_fraction: (late1 - late0) as f64 / (steps1 - steps0).max(1) as f64,
+        cpu_cores: (cpu1 - cpu0) / wall,
+        p50_us: pct(0.5),
+        p99_us: pct(0.99),
+    }
+}
+
+fn main() {
+    // `cargo bench` passes --bench; ignore arguments.
+    let counts: Vec<usize> = match std::env::var("USM_BENCH_SIMS") {
+        Ok(v) => v.split(',').filter_map(|x| x.trim().parse().ok()).collect(),
+        Err(_) => vec![10, 100, 200, 300, 400, 500, 600],
+    };
+    println!(
+        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state",
+        std::thread::available_parallelism().map_or(0, |n| n.get())
+    );
+    println!(
+        "{:>6} {:>14} {:>14} {:>9} {:>9} {:>10} {:>9} {:>9} {:>9}",
+        "sims", "states/s", "expected/s", "min rtf", "mean rtf", "late %", "cpu cores", "p50 us", "p99 us"
+    );
+    for n in counts {
+        let f = run(n);
+        println!(
+            "{:>6} {:>14.0} {:>14} {:>9.4} {:>9.4} {:>10.4} {:>9.2} {:>9.0} {:>9.0}",
+            f.sims,
+            f.state_rate,
+            f.sims * 50,
+            f.min_rtf,
+            f.mean_rtf,
+            100.0 * f.late_fraction,
+            f.cpu_cores,
+            f.p50_us,
+            f.p99_us
+        );
+    }
+}

@@ -1,0 +1,42 @@
+#![allow(clippy::unwrap_used)]
+//! The commented example config parses and resolves; precedence of the command line.
+
+use usm_server::config::{ServeArgs, ServeConfig};
+
+fn example() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("usmd.example.toml")
+}
+
+#[test]
+fn example_config_parses() {
+    let c = ServeConfig::resolve(ServeArgs { config: Some(example()), ..Default::default() }).unwrap();
+    assert_eq!(c.http.to_string(), "127.0.0.1:8080");
+    assert_eq!(c.zenoh_listen.as_deref(), Some("tcp/127.0.0.1:7447"));
+    assert_eq!(c.limits.max_sims, 2000);
+    assert!(!c.demo);
+    assert!(c.zenoh().is_ok());
+}
+
+#[test]
+fn command_line_wins_over_the_file_and_unknown_keys_fail() {
+    let args = ServeArgs {
+        config: Some(example()),
+        http: Some("127.0.0.1:9999".parse().unwrap()),
+        max_sims: Some(7),
+        server_id: Some("lab1".into()),
+        ..Default::default()
+    };
+    let c = ServeConfig::resolve(args).unwrap();
+    assert_eq!(c.http.port(), 9999);
+    assert_eq!(c.limits.max_sims, 7);
+    assert_eq!(c.server_id, "lab1");
+
+    let dir = std::env::temp_dir().join(format!("usmd-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "htpp = \"127.0.0.1:1\"\n").unwrap();
+    let err = ServeConfig::resolve(ServeArgs { config: Some(bad), ..Default::default() }).unwrap_err();
+    assert!(err.to_string().contains("htpp"), "{err}");
+    let bad_id = ServeConfig::resolve(ServeArgs { server_id: Some("a/b".into()), ..Default::default() });
+    assert!(bad_id.is_err());
+}
