@@ -2,8 +2,10 @@
 //! each publishing state at 50 Hz; prints the sustained figures, the CPU use, and the
 //! state-publication latency to a subscriber in this (another) process.
 //!
-//! cargo bench -p usm-server --bench load            (N = 100, 200, ..., 600)
+//! cargo bench -p usm-server --bench load            (N = 10, 100, 200, ..., 600)
 //! USM_BENCH_SIMS=500 cargo bench -p usm-server --bench load
+//! USM_BENCH_SUBSCRIBE=0 ...: nobody subscribes to the states (they are still published),
+//! which shows the server's own capacity without the subscriber's CPU on the same 2 cores.
 //!
 //! Everything runs on 127.0.0.1 with ports chosen here; every loop is bounded in time.
 
@@ -43,7 +45,7 @@ struct Figures {
     p99_us: f64,
 }
 
-fn run(n: usize) -> Figures {
+fn run(n: usize, subscribe: bool) -> Figures {
     let http_port = free_port();
     let zenoh = format!("tcp/127.0.0.1:{}", free_port());
     let mut child = Command::new(env!("CARGO_BIN_EXE_usmd"))
@@ -77,8 +79,9 @@ fn run(n: usize) -> Figures {
     let count = Arc::new(AtomicU64::new(0));
     let latencies: Arc<Mutex<Vec<i64>>> = Arc::new(Mutex::new(Vec::with_capacity(1 << 20)));
     let (cnt, lat) = (count.clone(), latencies.clone());
+    let key = if subscribe { "usm/v1/sims/*/state" } else { "usm/v1/nobody/listens/here" };
     let _sub = z
-        .declare_subscriber("usm/v1/sims/*/state")
+        .declare_subscriber(key)
         .callback(move |s| {
             let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as i64;
             if let Ok(m) = v1::State::decode(&*s.payload().to_bytes()) {
@@ -139,8 +142,9 @@ fn main() {
         Ok(v) => v.split(',').filter_map(|x| x.trim().parse().ok()).collect(),
         Err(_) => vec![10, 100, 200, 300, 400, 500, 600],
     };
+    let subscribe = std::env::var("USM_BENCH_SUBSCRIBE").map_or(true, |v| v != "0");
     println!(
-        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state",
+        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state; a subscriber to all states in this process: {subscribe}",
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
     println!(
@@ -148,7 +152,7 @@ fn main() {
         "sims", "states/s", "expected/s", "min rtf", "mean rtf", "late %", "cpu cores", "p50 us", "p99 us"
     );
     for n in counts {
-        let f = run(n);
+        let f = run(n, subscribe);
         println!(
             "{:>6} {:>14.0} {:>14} {:>9.4} {:>9.4} {:>10.4} {:>9.2} {:>9.0} {:>9.0}",
             f.sims,

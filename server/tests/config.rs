@@ -40,3 +40,30 @@ fn command_line_wins_over_the_file_and_unknown_keys_fail() {
     let bad_id = ServeConfig::resolve(ServeArgs { server_id: Some("a/b".into()), ..Default::default() });
     assert!(bad_id.is_err());
 }
+
+#[test]
+fn a_zenoh_config_file_is_passed_through_and_explicit_endpoints_override_it() {
+    let dir = std::env::temp_dir().join(format!("usmd-zcfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("zenoh.json5");
+    std::fs::write(&file, "{ mode: \"client\", connect: { endpoints: [\"tcp/127.0.0.1:7999\"] }, scouting: { multicast: { enabled: false } } }").unwrap();
+    let c = ServeConfig::resolve(ServeArgs {
+        zenoh_config: Some(file.clone()),
+        zenoh_listen: Some("none".into()),
+        ..Default::default()
+    })
+    .unwrap();
+    let z = c.zenoh().unwrap();
+    let mode = z.get_json("mode").unwrap();
+    assert!(mode.contains("client"), "{mode}");
+    let connect = z.get_json("connect/endpoints").unwrap();
+    assert!(connect.contains("7999"), "{connect}");
+    let c = ServeConfig::resolve(ServeArgs {
+        zenoh_config: Some(file),
+        zenoh_connect: vec!["tcp/127.0.0.1:7000".into()],
+        ..Default::default()
+    })
+    .unwrap();
+    let connect = c.zenoh().unwrap().get_json("connect/endpoints").unwrap();
+    assert!(connect.contains("7000") && !connect.contains("7999"), "{connect}");
+}
