@@ -182,16 +182,7 @@ impl Integrator {
                     let dx = self.f[j] - self.f[j + 1];
                     self.stiff_tau[j] = -(spring * dv + hg * kp * dx);
                 }
-                for i_link in 0..n {
-                    let mut tq = 0.0;
-                    if i_link < n - 1 {
-                        tq += self.stiff_tau[i_link];
-                    }
-                    if i_link > 0 {
-                        tq -= self.stiff_tau[i_link - 1];
-                    }
-                    self.stiff_force[i_link] = [0.0, 0.0, tq];
-                }
+                joint_torques_on_links(&self.stiff_tau, &mut self.stiff_force);
                 let dp = self.stiff.solve(model, &self.stiff_force, &self.zero_beta, &mut self.delta);
                 for (v, d) in self.f[half..half + n].iter_mut().zip(&self.delta) {
                     *v += d;
@@ -226,16 +217,7 @@ impl Integrator {
             let phase = w * t + j as f64 * gait.phase_offset_rad;
             self.stiff_tau[j] = kp * gait.amplitude_rad * w * phase.cos();
         }
-        for i in 0..n {
-            let mut tq = 0.0;
-            if i < n - 1 {
-                tq += self.stiff_tau[i];
-            }
-            if i > 0 {
-                tq -= self.stiff_tau[i - 1];
-            }
-            self.stiff_force[i] = [0.0, 0.0, tq];
-        }
+        joint_torques_on_links(&self.stiff_tau, &mut self.stiff_force);
         let factor = &mut self.dynamics.factor;
         let p = factor.solve(model, &self.stiff_force, &self.zero_beta2, &mut self.f_t[..n]);
         self.f_t[n] = p[0];
@@ -274,5 +256,20 @@ impl Integrator {
         fv[n + 1] = p_ddot[1];
         self.rhs_evaluations += 1;
         Ok(())
+    }
+}
+
+/// D^T tau as per-link generalized forces: +tau_j on link j, -tau_j on link j+1 (eq. 20).
+fn joint_torques_on_links(tau: &[f64], force: &mut [[f64; 3]]) {
+    let n = force.len();
+    for i in 0..n {
+        let mut tq = 0.0;
+        if i < n - 1 {
+            tq += tau[i];
+        }
+        if i > 0 {
+            tq -= tau[i - 1];
+        }
+        force[i] = [0.0, 0.0, tq];
     }
 }

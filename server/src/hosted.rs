@@ -225,29 +225,30 @@ impl Hosted {
         }
     }
 
+    fn require_mode(&self, needed: RunMode, what: &str) -> Result<(), CommandError> {
+        if self.mode == needed {
+            return Ok(());
+        }
+        Err(CommandError::Invalid(format!(
+            "{what} commands need {} mode; this simulation runs in {} mode",
+            mode_name(needed),
+            mode_name(self.mode)
+        )))
+    }
+
     fn apply_command(&mut self, kind: CommandKind, payload: &[u8]) -> Result<(), CommandError> {
         let model = self.sim.model();
         let (r, nj) = (model.effector_count(), model.joint_count());
         match kind {
             CommandKind::Effectors => {
                 let c: v1::EffectorCommand = decode("EffectorCommand", payload)?;
-                if self.mode != RunMode::Direct {
-                    return Err(CommandError::Invalid(format!(
-                        "effector commands need direct mode; this simulation runs in {:?} mode",
-                        self.mode
-                    )));
-                }
+                self.require_mode(RunMode::Direct, "effector")?;
                 check_values("forces", &c.forces, r)?;
                 self.effectors = Some(c.forces);
             }
             CommandKind::Joints => {
                 let c: v1::JointCommand = decode("JointCommand", payload)?;
-                if self.mode != RunMode::Direct {
-                    return Err(CommandError::Invalid(format!(
-                        "joint commands need direct mode; this simulation runs in {:?} mode",
-                        self.mode
-                    )));
-                }
+                self.require_mode(RunMode::Direct, "joint")?;
                 check_values("values", &c.values, nj)?;
                 let hold = match v1::JointCommandKind::try_from(c.kind) {
                     Ok(v1::JointCommandKind::Setpoints) => {
@@ -267,12 +268,7 @@ impl Hosted {
             }
             CommandKind::Wrench => {
                 let c: v1::WrenchCommand = decode("WrenchCommand", payload)?;
-                if self.mode != RunMode::Wrench {
-                    return Err(CommandError::Invalid(format!(
-                        "wrench commands need wrench mode; this simulation runs in {:?} mode",
-                        self.mode
-                    )));
-                }
+                self.require_mode(RunMode::Wrench, "wrench")?;
                 let w: [f64; 3] =
                     c.wrench.ok_or_else(|| CommandError::Invalid("the wrench field is missing".into()))?.into();
                 check_values("wrench", &w, 3)?;
