@@ -85,6 +85,16 @@ impl Default for Actuation {
     }
 }
 
+/// Clip each force to its effector's `max_force`: a real thruster saturates whatever asks
+/// for the force (the allocation applies the same clip to its own result).
+pub fn saturate(model: &Model, forces_n: &mut [f64]) {
+    for (f, e) in forces_n.iter_mut().zip(&model.effectors) {
+        if let Some(max) = e.max_force_n {
+            *f = f.clamp(-max, max);
+        }
+    }
+}
+
 /// CM PD law (28): tau_CM,d = kd (p_dot_ref - p_dot) + kp (p_ref - p), with the carrot
 /// reference and p_dot_ref = 0; third row kp wrap(psi_ref - psi_n), no derivative term.
 pub fn cm_pd(
@@ -167,7 +177,10 @@ impl Controller {
         forces.resize(r, 0.0);
         match &self.effectors {
             EffectorSource::Zero => forces.fill(0.0),
-            EffectorSource::Constant(f) => forces.copy_from_slice(f),
+            EffectorSource::Constant(f) => {
+                forces.copy_from_slice(f);
+                saturate(model, forces);
+            }
             EffectorSource::Allocated { gains, weights } => {
                 let tau = cm_pd(*gains, &out.guidance, p_cm, p_cm_dot, heading);
                 let Allocation { forces_n, condition, .. } = allocate(model, t_matrix, weights, tau);

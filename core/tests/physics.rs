@@ -494,3 +494,12 @@ fn sideways_motion_is_damped_by_drag() {
             .unwrap();
     assert!(p[0] > 0.0);
 }
+
+#[test]
+fn constant_forces_saturate_like_allocated_ones() {
+    let mut s = load_scenario("open-loop-current.json");
+    s.control.effector_forces = Some(vec![5.0, 0.2, 0.15]);
+    let sim = usm_core::Simulation::new(&s).unwrap();
+    // Effector 1 has max_force 3 N.
+    assert_eq!(sim.control().actuation.effector_forces_n, vec![3.0, 0.2, 0.15]);
+}

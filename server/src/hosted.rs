@@ -314,7 +314,11 @@ impl Hosted {
         }
         let actuation = match self.mode {
             RunMode::Direct => Actuation {
-                effector_forces_n: self.effectors.clone().unwrap_or_else(|| vec![0.0; r]),
+                effector_forces_n: {
+                    let mut f = self.effectors.clone().unwrap_or_else(|| vec![0.0; r]);
+                    usm_core::control::saturate(&model, &mut f);
+                    f
+                },
                 joints: match &self.joints {
                     Some(JointHold::Torques(u)) => JointDrive::Torque(u.clone()),
                     Some(JointHold::Setpoints(q)) => hold_joints(q.clone(), servo),
