@@ -42,6 +42,9 @@ const C: [[f64; 3]; 4] = [
     [-6.368_179_200_128_358, -6.795_620_944_466_837, 2.870_098_604_331_056],
 ];
 const M: [f64; 4] = [4.184_760_482_319_159_5, -0.285_192_017_355_495_6, 2.294_280_360_279_041_4, 1.0];
+/// The embedded second-order solution's weights, b_hat Gamma^-1 (Rang & Angermann's b_hat).
+/// M - M_HAT gives the local error estimate of a substep.
+const M_HAT: [f64; 4] = [3.907_010_534_671_192_3, 1.118_047_877_820_503_2, 0.521_650_232_611_490_7, 0.5];
 /// Stage times alpha_i (row sums of Rang & Angermann's alpha).
 const ALPHA: [f64; 4] = [0.0, 0.871_733_043_016_918, 0.731_579_957_788_852_4, 1.0];
 /// gamma_i: row sums of Rang & Angermann's Gamma, the weights of the explicit time
@@ -99,7 +102,9 @@ impl Integrator {
     }
 
     /// Advance `y` (layout above) from `t0_s` by `substeps` steps of `h_s` each, with the
-    /// effector forces and joint drive held.
+    /// effector forces and joint drive held. Returns the largest local error estimate of
+    /// its substeps (third- minus embedded second-order solution): max over the positions
+    /// [rad, m] and the velocities times `h_s` [rad, m].
     #[allow(clippy::too_many_arguments)]
     pub fn advance(
         &mut self,
@@ -110,7 +115,7 @@ impl Integrator {
         substeps: u32,
         effector_forces_n: &[f64],
         joints: &JointDrive,
-    ) -> Result<(), SingularChain> {
+    ) -> Result<f64, SingularChain> {
         let (kp, kd) = joints.servo_gains();
         // W = I - h gamma J is factored once per call, at the configuration of its start: a
         // W-method keeps its order for any J, and the mass matrix changes little in 10 ms.
@@ -120,11 +125,12 @@ impl Integrator {
             self.dynamics.frames.update_axes(&y[..self.n]);
             self.stiff.factor_with_spring(model, &self.dynamics.frames, spring)?;
         }
+        let mut error = 0.0f64;
         for k in 0..substeps {
             let t = t0_s + f64::from(k) * h_s;
-            self.substep(model, y, t, h_s, kp, kd, effector_forces_n, joints)?;
+            error = error.max(self.substep(model, y, t, h_s, kp, kd, effector_forces_n, joints)?);
         }
-        Ok(())
+        Ok(error)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -138,7 +144,7 @@ impl Integrator {
         kd: f64,
         effector_forces_n: &[f64],
         joints: &JointDrive,
-    ) -> Result<(), SingularChain> {
+    ) -> Result<f64, SingularChain> {
         let n = self.n;
         let half = n + 2;
         let hg = h * GAMMA;
@@ -198,10 +204,18 @@ impl Integrator {
                 u[half + d] = hg * v[d];
             }
         }
+        let mut error = 0.0f64;
         for (d, yv) in y.iter_mut().enumerate() {
-            *yv = self.y0[d] + M[0] * self.u[0][d] + M[1] * self.u[1][d] + M[2] * self.u[2][d] + M[3] * self.u[3][d];
+            let u = [self.u[0][d], self.u[1][d], self.u[2][d], self.u[3][d]];
+            *yv = self.y0[d] + M[0] * u[0] + M[1] * u[1] + M[2] * u[2] + M[3] * u[3];
+            let e = (M[0] - M_HAT[0]) * u[0]
+                + (M[1] - M_HAT[1]) * u[1]
+                + (M[2] - M_HAT[2]) * u[2]
+                + (M[3] - M_HAT[3]) * u[3];
+            let scale = if d < half { 1.0 } else { h };
+            error = error.max((e * scale).abs());
         }
-        Ok(())
+        Ok(error)
     }
 
     /// f_t = d/dt of the accelerations at fixed state: only the gait's reference moves,

@@ -9,9 +9,20 @@ use crate::integrator::Integrator;
 use crate::model::Model;
 use crate::scenario::{Scenario, ScenarioError};
 
-/// Integrator substeps per control step. Two ROS34PW2 substeps of 5 ms at 100 Hz keep the
-/// integration error of the paper cases near 1e-5 over 60 s (see the tests and BENCHMARKS.md).
-pub const DEFAULT_SUBSTEPS: u32 = 2;
+/// Integrator substeps per control step to try first. A step is then refined (2, 4, ...
+/// substeps, up to [`MAX_REFINEMENT`] times more) while the embedded error estimate of
+/// ROS34PW2 exceeds [`LOCAL_TOLERANCE`]: the quiet parts of a run take one 10 ms substep,
+/// turns and command jumps take more, and the error of the paper cases stays near 1e-5 over
+/// 60 s (see the tests and BENCHMARKS.md). The choice depends on the state only, so runs
+/// stay deterministic.
+pub const DEFAULT_SUBSTEPS: u32 = 1;
+
+/// Largest local error estimate accepted for a step: positions [rad, m] and velocities times
+/// the substep [rad, m].
+pub const LOCAL_TOLERANCE: f64 = 1e-6;
+
+/// At most this many times the first-try substeps.
+pub const MAX_REFINEMENT: u32 = 8;
 
 /// Substeps per gait period at least: the gait reference moves continuously inside the
 /// step, and its accuracy (distance swum over a minute) needs h <= 1 / (400 f).
@@ -82,8 +93,16 @@ pub struct Simulation {
     model: Arc<Model>,
     controller: Controller,
     step_hz: u32,
-    /// Fixed substeps per step; None = the automatic choice of [`Simulation::substeps_for`].
+    /// Fixed substeps per step; None = the automatic choice of [`Simulation::substeps_for`]
+    /// refined by the error estimate.
     substeps: Option<u32>,
+    /// Local error tolerance of the automatic choice.
+    tolerance: f64,
+    /// Substeps the last step took.
+    last_substeps: u32,
+    /// Substeps the next automatic step tries first (0: the drive's first choice). Kept
+    /// from step to step so that a busy phase does not pay a rejected try every step.
+    next_try: u32,
     state: State,
     integrator: Integrator,
     control: ControlOutput,
@@ -108,6 +127,9 @@ impl Simulation {
             controller,
             step_hz,
             substeps: None,
+            tolerance: LOCAL_TOLERANCE,
+            last_substeps: 0,
+            next_try: 0,
             state,
             integrator,
             control: ControlOutput::default(),
@@ -143,18 +165,31 @@ impl Simulation {
     pub fn rhs_evaluations(&self) -> u64 {
         self.integrator.rhs_evaluations
     }
-    /// Integrator substeps of the next step.
+    /// Integrator substeps the next step tries first.
     pub fn substeps(&self) -> u32 {
         self.substeps_for(&self.control.actuation.joints)
     }
-    /// Fix the integrator substeps per step (at least 1), overriding the automatic choice.
+    /// Integrator substeps the last step took (after refinement; 0 before the first step).
+    pub fn last_substeps(&self) -> u32 {
+        self.last_substeps
+    }
+    /// Fix the integrator substeps per step (at least 1), overriding the automatic choice
+    /// and its refinement.
     pub fn set_substeps(&mut self, substeps: u32) {
         self.substeps = Some(substeps.max(1));
+    }
+    /// Set the local error tolerance of the automatic substep choice (default
+    /// [`LOCAL_TOLERANCE`]); values that are not positive and finite are ignored.
+    pub fn set_local_tolerance(&mut self, tolerance: f64) {
+        if tolerance.is_finite() && tolerance > 0.0 {
+            self.tolerance = tolerance;
+        }
     }
 
     /// Replace the state (reset); the control output is re-evaluated for it.
     pub fn set_state(&mut self, state: State) {
         self.state = state;
+        self.next_try = 0;
         self.evaluate_control();
     }
 
@@ -223,17 +258,33 @@ impl Simulation {
     fn integrate(&mut self, actuation: &Actuation) -> Result<(), StepError> {
         let n = self.model.link_count();
         let step = self.state.step;
-        let s = &self.state;
-        self.y[..n].copy_from_slice(&s.psi);
-        self.y[n..n + 2].copy_from_slice(&s.p_cm);
-        self.y[n + 2..2 * n + 2].copy_from_slice(&s.psi_dot);
-        self.y[2 * n + 2..].copy_from_slice(&s.p_cm_dot);
         let t0 = self.time_s();
-        let substeps = self.substeps_for(&actuation.joints);
-        let h = 1.0 / (f64::from(self.step_hz) * f64::from(substeps));
-        self.integrator
-            .advance(&self.model, &mut self.y, t0, h, substeps, &actuation.effector_forces_n, &actuation.joints)
-            .map_err(|source| StepError::Singular { step, source })?;
+        let first = self.substeps_for(&actuation.joints);
+        let limit = if self.substeps.is_some() { first } else { first.saturating_mul(MAX_REFINEMENT) };
+        let adaptive = self.substeps.is_none();
+        let mut substeps = if adaptive { self.next_try.clamp(first, limit) } else { first };
+        let mut error;
+        loop {
+            let s = &self.state;
+            self.y[..n].copy_from_slice(&s.psi);
+            self.y[n..n + 2].copy_from_slice(&s.p_cm);
+            self.y[n + 2..2 * n + 2].copy_from_slice(&s.psi_dot);
+            self.y[2 * n + 2..].copy_from_slice(&s.p_cm_dot);
+            let h = 1.0 / (f64::from(self.step_hz) * f64::from(substeps));
+            error = self
+                .integrator
+                .advance(&self.model, &mut self.y, t0, h, substeps, &actuation.effector_forces_n, &actuation.joints)
+                .map_err(|source| StepError::Singular { step, source })?;
+            // A NaN estimate is not below the tolerance: refine, then report divergence.
+            if error <= self.tolerance || substeps >= limit {
+                break;
+            }
+            substeps = substeps.saturating_mul(2).min(limit);
+        }
+        self.last_substeps = substeps;
+        // Halving the substeps multiplies the estimate by about 2^3: try fewer next time only
+        // when that would pass with a margin.
+        self.next_try = if error * 4.0 <= self.tolerance { (substeps / 2).max(first) } else { substeps };
         if self.y.iter().any(|x| !x.is_finite()) {
             return Err(StepError::Diverged { step });
         }
@@ -247,7 +298,7 @@ impl Simulation {
         Ok(())
     }
 
-    /// Substeps used for a step with this joint drive: the fixed number if one was set,
+    /// Substeps a step with this joint drive tries first: the fixed number if one was set,
     /// else [`DEFAULT_SUBSTEPS`], more for a fast gait (see [`GAIT_SUBSTEPS_PER_PERIOD`]).
     pub fn substeps_for(&self, joints: &JointDrive) -> u32 {
         if let Some(fixed) = self.substeps {

@@ -197,3 +197,57 @@ fn a_diverging_state_is_reported_not_unwound() {
     sim.set_state(st2);
     assert!(sim.step().is_err());
 }
+
+#[test]
+fn the_embedded_error_estimate_is_of_the_embedded_methods_order() {
+    // The estimate is y3 - y2 of one substep: the local error of the second-order embedded
+    // solution, O(h^3). From the same mid-gait state, halving h must cut it by about 8.
+    let s = load_scenario("eel-gait.json");
+    let mut sim = Simulation::new(&s).unwrap();
+    for _ in 0..100 {
+        sim.step().unwrap();
+    }
+    let model = sim.model().clone();
+    let st = sim.state().clone();
+    let y0: Vec<f64> = st.psi.iter().chain(&st.p_cm).chain(&st.psi_dot).chain(&st.p_cm_dot).copied().collect();
+    let a = sim.control().actuation.clone();
+    let estimate = |h: f64| {
+        let mut integ = usm_core::integrator::Integrator::new(&model);
+        let mut y = y0.clone();
+        integ.advance(&model, &mut y, sim.time_s(), h, 1, &a.effector_forces_n, &a.joints).unwrap()
+    };
+    let e: Vec<f64> = [4e-3, 2e-3, 1e-3].iter().map(|&h| estimate(h)).collect();
+    for w in e.windows(2) {
+        let order = (w[0] / w[1]).log2();
+        assert!((2.5..3.6).contains(&order), "estimate order {order} ({e:?})");
+    }
+}
+
+#[test]
+fn steps_are_refined_where_the_error_estimate_asks_and_only_there() {
+    // Paper case 1 starts with a sharp turn (large joint setpoint jumps): the first steps
+    // are refined; the calm cruise later takes one 10 ms substep.
+    let s = load_scenario("paper-case-1.json");
+    let mut sim = Simulation::new(&s).unwrap();
+    let mut fine = sim_with_substeps(&s, 64);
+    sim.step().unwrap();
+    fine.step().unwrap();
+    assert!(sim.last_substeps() >= 2, "first step took {}", sim.last_substeps());
+    let mut counts = [0u32; 4];
+    let mut dpsi = 0.0f64;
+    for _ in 1..6000 {
+        sim.step().unwrap();
+        fine.step().unwrap();
+        counts[sim.last_substeps().trailing_zeros().min(3) as usize] += 1;
+        for (x, y) in sim.state().psi.iter().zip(&fine.state().psi) {
+            dpsi = dpsi.max((x - y).abs());
+        }
+    }
+    eprintln!("steps with 1, 2, 4, 8 substeps: {counts:?}; max |dpsi| {dpsi:.3e} rad");
+    assert!(counts[0] > 5000, "{counts:?}");
+    assert!(dpsi < 5e-6, "{dpsi:e}");
+    // A fixed substep count switches the refinement off.
+    let mut fixed = sim_with_substeps(&s, 1);
+    fixed.step().unwrap();
+    assert_eq!(fixed.last_substeps(), 1);
+}

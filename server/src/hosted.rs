@@ -404,6 +404,14 @@ impl Hosted {
         }
     }
 
+    /// Start the measurement window at `start` (the scheduler: one period before the first
+    /// deadline), so that a late first step counts against the real-time factor instead of
+    /// the catch-up after it counting for it.
+    pub fn start_rtf_window_at(&mut self, start: Instant) {
+        self.rtf_window = (start, self.sim.time_s());
+        self.rtf_restart = false;
+    }
+
     /// Restart the measurement window (after a pause or a rate change).
     pub fn restart_rtf_window(&mut self, now: Instant) {
         self.rtf_window = (now, self.sim.time_s());

@@ -152,8 +152,15 @@ fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBoo
             Some(Msg::Stop) => return,
             Some(Msg::Schedule(e)) => {
                 load.fetch_add(1, Ordering::Relaxed);
-                e.hosted.lock().restart_rtf_window(Instant::now());
-                push(&mut heap, Instant::now(), e);
+                let now = Instant::now();
+                {
+                    // The window opens one period before the first deadline: the first step
+                    // is computed at the start of the interval it simulates.
+                    let mut h = e.hosted.lock();
+                    let period = h.period();
+                    h.start_rtf_window_at(now.checked_sub(period).unwrap_or(now));
+                }
+                push(&mut heap, now, e);
                 continue;
             }
             None => {}
