@@ -47,6 +47,10 @@ pub struct Scenario {
     /// hold safe commands (default 0.5).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub watchdog_timeout: Option<f64>,
+    /// Record the hosted session to MCAP from its creation (default false); the server
+    /// chooses the file (its record directory, named by simulation id and UTC time).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<bool>,
 }
 
 /// Who computes a hosted simulation's commands.

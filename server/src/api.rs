@@ -87,6 +87,8 @@ impl From<RegistryError> for Problem {
             }
             RegistryError::Conflict(_) => Problem::new(StatusCode::CONFLICT, e.to_string()),
             RegistryError::Bus(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
+            // The disk or the recorder failed: the server's problem, not the request's.
+            RegistryError::Recording(_) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
         }
     }
 }
@@ -141,6 +143,11 @@ pub struct SimView {
     pub commands_rejected: u64,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fault: Option<String>,
+    /// The recording file (see `/v1/recordings`) while recording.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recording: Option<String>,
+    /// Messages the recorder had to drop (queue full); each loss is also noted in the file.
+    pub recording_lost: u64,
     pub keys: SimKeys,
 }
 
@@ -165,7 +172,28 @@ fn view(info: usm_proto::v1::SimInfo) -> SimView {
         late_steps: info.late_steps,
         commands_rejected: info.commands_rejected,
         fault: (!info.fault.is_empty()).then_some(info.fault),
+        recording: (!info.recording.is_empty()).then_some(info.recording),
+        recording_lost: info.recording_lost,
     }
+}
+
+/// A recording file in the server's record directory.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RecordingView {
+    pub name: String,
+    pub size_bytes: u64,
+    /// Last modification, Unix seconds.
+    pub modified_unix_s: u64,
+    /// Whether a simulation is still writing it.
+    pub open: bool,
+    /// Where to download it.
+    pub url: String,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RecordingList {
+    pub dir: String,
+    pub recordings: Vec<RecordingView>,
 }
 
 #[derive(Debug, Serialize, ToSchema)]
@@ -195,8 +223,38 @@ pub struct StepQuery {
 #[derive(OpenApi)]
 #[openapi(
     info(title = "usm-sim API", description = "Create and steer underwater swimming manipulator simulations"),
-    paths(create_sim, list_sims, get_sim, delete_sim, pause_sim, resume_sim, reset_sim, step_sim, set_rate, healthz),
-    components(schemas(Problem, SimView, SimKeys, SimList, StepRequest, RateRequest))
+    paths(
+        create_sim,
+        list_sims,
+        get_sim,
+        delete_sim,
+        pause_sim,
+        resume_sim,
+        reset_sim,
+        step_sim,
+        set_rate,
+        healthz,
+        list_recordings,
+        get_recording,
+        start_recording,
+        stop_recording,
+        create_replay,
+        list_replays,
+        get_replay,
+        delete_replay
+    ),
+    components(schemas(
+        Problem,
+        SimView,
+        SimKeys,
+        SimList,
+        StepRequest,
+        RateRequest,
+        RecordingView,
+        RecordingList,
+        ReplayRequest,
+        ReplayView
+    ))
 )]
 #[derive(Debug)]
 pub struct ApiDoc;
@@ -211,6 +269,12 @@ pub fn router(state: ApiState) -> Router {
         .route("/v1/sims/{id}/reset", post(reset_sim))
         .route("/v1/sims/{id}/step", post(step_sim))
         .route("/v1/sims/{id}/real_time_factor", post(set_rate).put(set_rate))
+        .route("/v1/sims/{id}/recording/start", post(start_recording))
+        .route("/v1/sims/{id}/recording/stop", post(stop_recording))
+        .route("/v1/recordings", get(list_recordings))
+        .route("/v1/recordings/{name}", get(get_recording))
+        .route("/v1/replays", post(create_replay).get(list_replays))
+        .route("/v1/replays/{id}", get(get_replay).delete(delete_replay))
         .route("/v1/openapi.json", get(openapi))
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
@@ -396,6 +460,242 @@ async fn set_rate(State(st): State<ApiState>, Path(id): Path<String>, body: Body
         Err(e) => Problem::new(StatusCode::BAD_REQUEST, format!("rate request: {e}"))
             .field("real_time_factor")
             .into_response(),
+    }
+}
+
+/// A recording's file name as REST takes it: a plain `*.mcap` name in the record
+/// directory, never a path. The error says why.
+pub fn check_recording_name(name: &str) -> Result<(), String> {
+    let plain = !name.is_empty()
+        && !name.starts_with('.')
+        && !name.contains("..")
+        && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_'));
+    if !plain {
+        return Err(format!(
+            "recording name {name:?} refused: a plain file name is expected (letters, digits, '.', '-', '_'; no paths)"
+        ));
+    }
+    if !name.ends_with(".mcap") {
+        return Err(format!("recording name {name:?}: not an .mcap file"));
+    }
+    Ok(())
+}
+
+fn bad_name(field: &str, why: String) -> Response {
+    Problem::new(StatusCode::BAD_REQUEST, why).field(field).into_response()
+}
+
+fn open_recordings(reg: &Registry) -> std::collections::BTreeSet<String> {
+    reg.list().iter().filter_map(|e| e.hosted.lock().recording().map(crate::record::Recording::name)).collect()
+}
+
+#[utoipa::path(get, path = "/v1/recordings", responses((status = 200, body = RecordingList)))]
+async fn list_recordings(State(st): State<ApiState>) -> Response {
+    let reg = st.registry.clone();
+    let open = open_recordings(&reg);
+    let dir = reg.record_dir.clone();
+    let listed = tokio::task::spawn_blocking(move || -> std::io::Result<Vec<RecordingView>> {
+        let mut out = Vec::new();
+        let rd = match std::fs::read_dir(&dir) {
+            Ok(rd) => rd,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+            Err(e) => return Err(e),
+        };
+        for entry in rd.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if check_recording_name(&name).is_err() {
+                continue;
+            }
+            let Ok(meta) = entry.metadata() else { continue };
+            if !meta.is_file() {
+                continue;
+            }
+            let modified = meta
+                .modified()
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_secs());
+            out.push(RecordingView {
+                url: format!("/v1/recordings/{name}"),
+                open: open.contains(&name),
+                name,
+                size_bytes: meta.len(),
+                modified_unix_s: modified,
+            });
+        }
+        out.sort_by(|a, b| a.name.cmp(&b.name));
+        Ok(out)
+    })
+    .await;
+    match listed {
+        Ok(Ok(recordings)) => {
+            Json(RecordingList { dir: st.registry.record_dir.display().to_string(), recordings }).into_response()
+        }
+        Ok(Err(e)) => {
+            Problem::new(StatusCode::INTERNAL_SERVER_ERROR, format!("listing recordings: {e}")).into_response()
+        }
+        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("listing recordings: {e}")).into_response(),
+    }
+}
+
+/// Download a recording (an open one is readable up to its last flush).
+#[utoipa::path(get, path = "/v1/recordings/{name}", params(("name" = String, Path)),
+    responses((status = 200, content_type = "application/octet-stream"), (status = 400, body = Problem), (status = 404, body = Problem)))]
+async fn get_recording(State(st): State<ApiState>, Path(name): Path<String>) -> Response {
+    if let Err(why) = check_recording_name(&name) {
+        return bad_name("name", why);
+    }
+    let path = st.registry.record_dir.join(&name);
+    match tokio::fs::read(&path).await {
+        Ok(bytes) => (
+            [
+                (header::CONTENT_TYPE, "application/octet-stream".to_owned()),
+                (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}\"")),
+            ],
+            bytes,
+        )
+            .into_response(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Problem::new(StatusCode::NOT_FOUND, format!("no recording {name:?}")).into_response()
+        }
+        Err(e) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, format!("reading {name}: {e}")).into_response(),
+    }
+}
+
+fn recording_reply(status: StatusCode, id: &str, name: &str) -> Response {
+    (status, Json(serde_json::json!({"sim": id, "recording": name, "url": format!("/v1/recordings/{name}")})))
+        .into_response()
+}
+
+/// Start recording a simulation to a new file in the record directory.
+#[utoipa::path(post, path = "/v1/sims/{id}/recording/start", params(("id" = String, Path)),
+    responses((status = 201), (status = 404, body = Problem), (status = 409, body = Problem)))]
+async fn start_recording(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    let reg = st.registry.clone();
+    let i = id.clone();
+    match tokio::task::spawn_blocking(move || reg.start_recording(&i)).await {
+        Ok(Ok(name)) => recording_reply(StatusCode::CREATED, &id, &name),
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("start recording: {e}")).into_response(),
+    }
+}
+
+/// Stop recording: the file is finished with its summary and index.
+#[utoipa::path(post, path = "/v1/sims/{id}/recording/stop", params(("id" = String, Path)),
+    responses((status = 200), (status = 404, body = Problem), (status = 409, body = Problem)))]
+async fn stop_recording(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    let reg = st.registry.clone();
+    let i = id.clone();
+    match tokio::task::spawn_blocking(move || reg.stop_recording(&i)).await {
+        Ok(Ok(name)) => recording_reply(StatusCode::OK, &id, &name),
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("stop recording: {e}")).into_response(),
+    }
+}
+
+/// A replay to start: a recording of this server's record directory.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayRequest {
+    /// The recording's file name (see `/v1/recordings`).
+    pub recording: String,
+    /// Speed relative to the recording (default 1).
+    pub rate: Option<f64>,
+    /// Start again at the end (default false).
+    #[serde(rename = "loop")]
+    pub looped: Option<bool>,
+    /// Simulated times [s] to start and end at.
+    pub start: Option<f64>,
+    pub end: Option<f64>,
+    /// Key suffixes to replay (default `state`, `events`).
+    pub topics: Option<Vec<String>>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ReplayView {
+    /// The id its keys use: `{recorded sim id}.replay{tag}`.
+    pub id: String,
+    pub replay_id: String,
+    pub recording: String,
+    pub recorded_sim: String,
+    pub messages: usize,
+    pub published: u64,
+    pub position_s: f64,
+    pub finished: bool,
+    pub keys: SimKeys,
+}
+
+fn replay_view(r: &crate::replay::Replay) -> ReplayView {
+    ReplayView {
+        id: r.sim_id.clone(),
+        replay_id: r.replay_id.clone(),
+        recording: std::path::Path::new(&r.file)
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        recorded_sim: r.recorded_id.clone(),
+        messages: r.messages,
+        published: r.published(),
+        position_s: r.position_s(),
+        finished: r.is_finished(),
+        keys: SimKeys::of(&r.sim_id),
+    }
+}
+
+/// Replay a recording over Zenoh (paced by its recorded simulation time, scaled by `rate`);
+/// pause, resume and seek it through its `control` queryable.
+#[utoipa::path(post, path = "/v1/replays", request_body = ReplayRequest,
+    responses((status = 201, body = ReplayView), (status = 400, body = Problem), (status = 404, body = Problem), (status = 409, body = Problem)))]
+async fn create_replay(State(st): State<ApiState>, body: Body) -> Response {
+    let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
+    let req: ReplayRequest = match serde_json::from_slice(&bytes) {
+        Ok(r) => r,
+        Err(e) => return Problem::new(StatusCode::BAD_REQUEST, format!("replay request: {e}")).into_response(),
+    };
+    if let Err(why) = check_recording_name(&req.recording) {
+        return bad_name("recording", why);
+    }
+    let opts = crate::replay::ReplayOptions {
+        rate: req.rate.unwrap_or(1.0),
+        looped: req.looped.unwrap_or(false),
+        start_s: req.start,
+        end_s: req.end,
+        topics: req.topics.unwrap_or_default(),
+    };
+    let reg = st.registry.clone();
+    match tokio::task::spawn_blocking(move || reg.start_replay(&req.recording, opts)).await {
+        Ok(Ok((id, _, _))) => match st.registry.replays.lock().get(&id) {
+            Some(r) => (StatusCode::CREATED, Json(replay_view(r))).into_response(),
+            None => Problem::new(StatusCode::NOT_FOUND, format!("replay {id} ended")).into_response(),
+        },
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("replay: {e}")).into_response(),
+    }
+}
+
+#[utoipa::path(get, path = "/v1/replays", responses((status = 200, body = Vec<ReplayView>)))]
+async fn list_replays(State(st): State<ApiState>) -> Json<Vec<ReplayView>> {
+    Json(st.registry.replays.lock().values().map(replay_view).collect())
+}
+
+#[utoipa::path(get, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 200, body = ReplayView), (status = 404, body = Problem)))]
+async fn get_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    match st.registry.replays.lock().get(&id) {
+        Some(r) => Json(replay_view(r)).into_response(),
+        None => Problem::new(StatusCode::NOT_FOUND, format!("no replay {id:?}")).into_response(),
+    }
+}
+
+#[utoipa::path(delete, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 204), (status = 404, body = Problem)))]
+async fn delete_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    let reg = st.registry.clone();
+    match tokio::task::spawn_blocking(move || reg.stop_replay(&id)).await {
+        Ok(Ok(())) => StatusCode::NO_CONTENT.into_response(),
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("replay: {e}")).into_response(),
     }
 }
 

@@ -5,6 +5,8 @@ use std::time::{Duration, Instant};
 
 use usm_core::{Scenario, Simulation, StepError};
 
+use crate::hosted::{Hosted, Status};
+
 /// Per-run figures printed after a batch run.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Summary {
@@ -74,6 +76,12 @@ pub enum RunError {
     Scenario(#[from] usm_core::ScenarioError),
     #[error("simulation failed: {0}")]
     Step(#[from] StepError),
+    #[error("{0}")]
+    Fault(String),
+    #[error(transparent)]
+    Record(#[from] crate::record::RecordError),
+    #[error("recording: {0}")]
+    Close(String),
     #[error("writing the CSV: {0}")]
     Io(#[from] io::Error),
 }
@@ -122,20 +130,49 @@ pub fn csv_row(sim: &Simulation, out: &mut String) {
     push(out, c.guidance.heading_ref_rad);
 }
 
-/// Run a scenario for `duration_s` (default: the scenario's), writing CSV rows to `csv`.
+/// The simulation id of a batch run (in recorded keys).
+pub const BATCH_SIM_ID: &str = "run-1";
+
+/// Run a scenario for `duration_s` (default: the scenario's), writing CSV rows to `csv` and,
+/// with `record`, the session to that MCAP file. The run goes through the same hosting code
+/// as `usmd serve` (server mode: the scenario's whole control stack), so a recording of it
+/// re-simulates like a served one.
 pub fn run(
     scenario: &Scenario,
     duration_s: Option<f64>,
     mut csv: Option<&mut dyn Write>,
     progress: bool,
+    record: Option<&std::path::Path>,
 ) -> Result<Summary, RunError> {
-    let mut sim = Simulation::new(scenario)?;
-    let n = sim.model().link_count();
-    let r = sim.model().effector_count();
+    let mut hosted_scenario = scenario.clone();
+    hosted_scenario.mode = Some(usm_core::scenario::RunMode::Server);
+    hosted_scenario.clock = Some(usm_core::scenario::ClockMode::Fast);
+    hosted_scenario.record = None;
+    let mut host = Hosted::new(BATCH_SIM_ID.to_owned(), hosted_scenario)?;
+    let recorder = match record {
+        Some(path) => {
+            let info = crate::record::SessionInfo {
+                sim_id: BATCH_SIM_ID.to_owned(),
+                server_id: "run".into(),
+                scenario_json: host.scenario.to_json(),
+                step_hz: host.sim().step_hz(),
+            };
+            let file = crate::record::SessionFile::create(path, &info, host.sim().model().clone())?;
+            let recorder = crate::record::Recorder::start().map_err(RunError::Io)?;
+            // Batch runs wait for the recorder instead of dropping messages.
+            host.start_recording(recorder.attach_blocking(file)?);
+            let ev = host.event(usm_proto::v1::EventKind::Created, format!("batch run of {:?}", scenario.name), "");
+            host.record_event(&ev);
+            Some(recorder)
+        }
+        None => None,
+    };
+    let n = host.sim().model().link_count();
+    let r = host.sim().model().effector_count();
     let duration = duration_s.unwrap_or(scenario.duration);
-    let hz = f64::from(sim.step_hz());
+    let hz = f64::from(host.sim().step_hz());
     let steps = (duration * hz).round() as u64;
-    let has_guidance = sim.controller().guidance.is_some();
+    let has_guidance = host.sim().controller().guidance.is_some();
     let mut max_force = vec![0.0f64; r];
     let mut effort = vec![0.0f64; r];
     let mut settle: Option<f64> = Some(0.0);
@@ -148,9 +185,10 @@ pub fn run(
     let show_progress = progress && io::stderr().is_terminal() && steps > 0;
     let mut last_draw = Instant::now();
     let start = Instant::now();
-    let rhs0 = sim.rhs_evaluations();
+    let rhs0 = host.sim().rhs_evaluations();
     let dt = 1.0 / hz;
     for k in 0..=steps {
+        let sim = host.sim();
         let t = sim.time_s();
         let c = sim.control();
         let e = c.guidance.cross_track_m.abs();
@@ -179,20 +217,30 @@ pub fn run(
             }
         }
         if let Some(w) = csv.as_deref_mut() {
-            csv_row(&sim, &mut line);
+            csv_row(sim, &mut line);
             w.write_all(line.as_bytes())?;
             w.write_all(b"\n")?;
         }
         if k == steps {
             break;
         }
-        sim.step()?;
+        host.step(Instant::now());
+        if host.status == Status::Faulted {
+            return Err(RunError::Fault(host.fault.clone().unwrap_or_else(|| "simulation faulted".into())));
+        }
         if show_progress && last_draw.elapsed() > Duration::from_millis(100) {
             last_draw = Instant::now();
-            draw_progress(k + 1, steps, sim.time_s(), start.elapsed());
+            draw_progress(k + 1, steps, host.sim().time_s(), start.elapsed());
         }
     }
     let wall_time = start.elapsed();
+    if let Some(recorder) = recorder {
+        if let Some(rec) = host.take_recording() {
+            rec.close(Duration::from_secs(60)).map_err(RunError::Close)?;
+        }
+        recorder.stop(Duration::from_secs(10));
+    }
+    let sim = host.sim();
     if show_progress {
         draw_progress(steps, steps, sim.time_s(), wall_time);
         eprintln!();

@@ -28,6 +28,10 @@ pub struct BusHandles {
 
 /// Whether this server must answer for a simulation id it does not host.
 fn answers_for_unknown(reg: &Registry, sim_id: &str) -> bool {
+    // A replay answers for itself, wherever it runs.
+    if crate::replay::is_replay_id(sim_id) {
+        return false;
+    }
     match keys::issuing_server(sim_id) {
         Some(s) if s == reg.server_id => true,
         Some(s) => !reg.live_servers.read().contains(s),

@@ -55,6 +55,9 @@ pub struct ServeArgs {
     /// Seconds to finish work on SIGINT/SIGTERM before exiting anyway.
     #[arg(long, env = "USMD_SHUTDOWN_TIMEOUT")]
     pub shutdown_timeout: Option<f64>,
+    /// Where recordings are written and read (created when needed; default ./recordings).
+    #[arg(long, env = "USMD_RECORD_DIR")]
+    pub record_dir: Option<PathBuf>,
 }
 
 /// The same settings in a TOML file.
@@ -74,6 +77,7 @@ pub struct FileConfig {
     pub workers: Option<usize>,
     pub server_id: Option<String>,
     pub shutdown_timeout: Option<f64>,
+    pub record_dir: Option<PathBuf>,
 }
 
 /// Limits reported in errors when hit.
@@ -104,6 +108,7 @@ pub struct ServeConfig {
     pub workers: usize,
     pub server_id: String,
     pub shutdown_timeout_s: f64,
+    pub record_dir: PathBuf,
 }
 
 impl ServeConfig {
@@ -148,6 +153,7 @@ impl ServeConfig {
             workers,
             server_id,
             shutdown_timeout_s: args.shutdown_timeout.or(file.shutdown_timeout).unwrap_or(5.0).clamp(0.1, 600.0),
+            record_dir: args.record_dir.or(file.record_dir).unwrap_or_else(|| PathBuf::from("recordings")),
         })
     }
 

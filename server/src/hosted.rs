@@ -10,7 +10,9 @@ use usm_core::kinematics::LinkFrames;
 use usm_core::scenario::{ClockMode, RunMode};
 use usm_core::{Scenario, Simulation, State};
 use usm_proto::v1::{self, EventKind, SimStatus};
-use usm_proto::{check_values, decode, CommandError};
+use usm_proto::{check_values, decode, CommandError, Message};
+
+use crate::record::{log_time_ns, wall_ns, Recording, Topic};
 
 /// Shortest span over which a real-time factor is reported [s].
 pub const RTF_MIN_SPAN_S: f64 = 1.0;
@@ -99,6 +101,12 @@ pub struct Hosted {
     pub commands_rejected: u64,
     pub late_steps: u64,
     pub steps_taken: u64,
+    /// The open recording, if any.
+    recording: Option<Recording>,
+    /// Messages lost by this simulation's earlier recordings.
+    recording_lost_before: u64,
+    /// Re-simulation: the watchdog trips only when told to (as recorded), never on time.
+    driven: bool,
     /// (wall, sim time) at the start of the current measurement window.
     rtf_window: (Instant, f64),
     /// Start a new window at the next step completion (so that it spans whole periods).
@@ -145,10 +153,81 @@ impl Hosted {
             commands_rejected: 0,
             late_steps: 0,
             steps_taken: 0,
+            recording: None,
+            recording_lost_before: 0,
+            driven: false,
             rtf_window: (Instant::now(), 0.0),
             rtf_restart: true,
             measured_rtf: 0.0,
         })
+    }
+
+    /// Host a scenario for re-simulation: commands and watchdog trips come from a
+    /// recording (see [`Hosted::trip_watchdog`]), never from the wall clock.
+    pub fn new_driven(id: String, scenario: Scenario) -> Result<Self, usm_core::ScenarioError> {
+        let mut h = Self::new(id, scenario)?;
+        h.driven = true;
+        Ok(h)
+    }
+
+    /// Start recording into `rec`: the current state is its first message.
+    pub fn start_recording(&mut self, rec: Recording) {
+        self.recording = Some(rec);
+        let state = self.state_message();
+        self.record(Topic::State, state.encode_to_vec());
+    }
+
+    /// Stop recording; the caller closes the file.
+    pub fn take_recording(&mut self) -> Option<Recording> {
+        let rec = self.recording.take();
+        if let Some(r) = &rec {
+            self.recording_lost_before += r.lost;
+        }
+        rec
+    }
+
+    pub fn recording(&self) -> Option<&Recording> {
+        self.recording.as_ref()
+    }
+
+    fn record(&mut self, topic: Topic, data: Vec<u8>) {
+        let log_ns = log_time_ns(self.sim.state().step, self.sim.step_hz());
+        if let Some(r) = &mut self.recording {
+            r.record(topic, log_ns, wall_ns(), data);
+        }
+    }
+
+    /// Record what an operation produced (events first: they happened before the state).
+    pub fn record_out(&mut self, out: &StepOutput) {
+        if self.recording.is_none() {
+            return;
+        }
+        for ev in &out.events {
+            self.record_event(ev);
+        }
+        if let Some(st) = &out.state {
+            self.record(Topic::State, st.encode_to_vec());
+        }
+    }
+
+    pub fn record_event(&mut self, ev: &v1::Event) {
+        if let Some(r) = &mut self.recording {
+            let log_ns = log_time_ns(ev.step, self.sim.step_hz());
+            r.record(Topic::Events, log_ns, wall_ns(), ev.encode_to_vec());
+        }
+    }
+
+    /// Re-simulation: trip the watchdog now, as the recording says the server did.
+    pub fn trip_watchdog(&mut self) {
+        self.watchdog_tripped = true;
+        self.safe_setpoints = self.sim.state().joint_angles().collect();
+    }
+
+    /// Re-simulation: apply a recorded command (it was valid when recorded).
+    pub fn apply_recorded(&mut self, kind: CommandKind, payload: &[u8]) -> Result<(), CommandError> {
+        self.apply_command(kind, payload)?;
+        self.watchdog_tripped = false;
+        Ok(())
     }
 
     pub fn sim(&self) -> &Simulation {
@@ -203,6 +282,13 @@ impl Hosted {
     pub fn command(&mut self, kind: CommandKind, payload: &[u8], key: &str) -> Result<StepOutput, v1::Event> {
         match self.apply_command(kind, payload) {
             Ok(()) => {
+                // Recorded as applied: at the state the next step starts from.
+                let topic = match kind {
+                    CommandKind::Effectors => Topic::Effectors,
+                    CommandKind::Joints => Topic::Joints,
+                    CommandKind::Wrench => Topic::Wrench,
+                };
+                self.record(topic, payload.to_vec());
                 self.last_command = Some(Instant::now());
                 let mut out = StepOutput::default();
                 if self.watchdog_tripped {
@@ -211,7 +297,9 @@ impl Hosted {
                         out.events.push(self.event(EventKind::Watchdog, "client commands resumed", key));
                     }
                 }
+                self.record_out(&out);
                 if self.clock == ClockMode::Lockstep && self.status == Status::Running {
+                    // step() records its own output.
                     let step = self.step(Instant::now());
                     out.state = step.state;
                     out.events.extend(step.events);
@@ -220,7 +308,9 @@ impl Hosted {
             }
             Err(e) => {
                 self.commands_rejected += 1;
-                Err(self.event(EventKind::CommandRejected, format!("rejected {}: {e}", kind.suffix()), key))
+                let ev = self.event(EventKind::CommandRejected, format!("rejected {}: {e}", kind.suffix()), key);
+                self.record_event(&ev);
+                Err(ev)
             }
         }
     }
@@ -282,23 +372,27 @@ impl Hosted {
     fn client_actuation(&mut self, now: Instant) -> (Actuation, Option<v1::Event>) {
         let model = self.sim.model().clone();
         let (r, nj) = (model.effector_count(), model.joint_count());
-        let silent = self.last_command.is_none_or(|t| now.duration_since(t) > self.watchdog);
+        let silent = !self.driven && self.last_command.is_none_or(|t| now.duration_since(t) > self.watchdog);
         // Lockstep runs on commands: a quiet client is not a fault there.
         let watchdog_applies = self.clock != ClockMode::Lockstep;
         let mut event = None;
         if watchdog_applies && silent && !self.watchdog_tripped {
             self.watchdog_tripped = true;
             self.safe_setpoints = self.sim.state().joint_angles().collect();
+            // Key "trip": re-simulation replays the trip at this step (announced or not).
+            let trip = self.event(
+                EventKind::Watchdog,
+                format!(
+                    "no client command for {:.3} s: holding zero forces and the current joint angles",
+                    self.watchdog.as_secs_f64()
+                ),
+                "trip",
+            );
             if self.last_command.is_some() {
                 self.watchdog_announced = true;
-                event = Some(self.event(
-                    EventKind::Watchdog,
-                    format!(
-                        "no client command for {:.3} s: holding zero forces and the current joint angles",
-                        self.watchdog.as_secs_f64()
-                    ),
-                    "",
-                ));
+                event = Some(trip);
+            } else {
+                self.record_event(&trip);
             }
         }
         let servo = self.sim.controller().servo;
@@ -375,6 +469,7 @@ impl Hosted {
             self.fault = Some(msg.clone());
             out.events.push(self.event(EventKind::Fault, msg, ""));
             out.state = Some(self.state_message());
+            self.record_out(&out);
             return out;
         }
         self.steps_taken += 1;
@@ -386,6 +481,7 @@ impl Hosted {
             self.publish_phase = (self.publish_phase - 1.0).max(0.0);
             out.state = Some(self.state_message());
         }
+        self.record_out(&out);
         out
     }
 
@@ -485,6 +581,10 @@ impl Hosted {
             publish_hz: self.scenario.rates.publish_hz,
             scenario_json: self.scenario.to_json(),
             fault: self.fault.clone().unwrap_or_default(),
+            recording: self.recording.as_ref().map(Recording::name).unwrap_or_default(),
+            recording_lost: self.recording_lost_before + self.recording.as_ref().map_or(0, |r| r.lost),
+            replay_id: String::new(),
+            replay_of: String::new(),
         }
     }
 }

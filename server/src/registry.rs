@@ -7,9 +7,10 @@
 //! token and publishers go with the last reference.
 
 use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use parking_lot::{Mutex, RwLock};
 use usm_core::Scenario;
@@ -20,6 +21,7 @@ use zenoh::Wait;
 use crate::config::Limits;
 use crate::hosted::{Hosted, StepOutput};
 use crate::keys;
+use crate::record::{utc_stamp, wall_ns, Recorder, Recording, SessionFile, SessionInfo};
 use crate::scheduler::Scheduler;
 
 /// One hosted simulation with its bus handles.
@@ -71,6 +73,8 @@ pub enum RegistryError {
     Conflict(String),
     #[error("zenoh: {0}")]
     Bus(String),
+    #[error("recording: {0}")]
+    Recording(String),
 }
 
 /// A control operation.
@@ -97,10 +101,25 @@ pub struct Registry {
     /// Servers seen alive on the bus (liveliness), ours included.
     pub live_servers: RwLock<std::collections::BTreeSet<String>>,
     pub started: Instant,
+    pub recorder: Arc<Recorder>,
+    /// Where recordings are written; REST serves files from here only.
+    pub record_dir: PathBuf,
+    /// Replays started over REST, by their simulation id.
+    pub replays: Mutex<BTreeMap<String, crate::replay::Replay>>,
 }
 
+/// How long stopping a recording may wait for the recorder to finish the file.
+const CLOSE_TIMEOUT: Duration = Duration::from_secs(10);
+
 impl Registry {
-    pub fn new(server_id: String, limits: Limits, session: zenoh::Session, scheduler: Scheduler) -> Self {
+    pub fn new(
+        server_id: String,
+        limits: Limits,
+        session: zenoh::Session,
+        scheduler: Scheduler,
+        recorder: Arc<Recorder>,
+        record_dir: PathBuf,
+    ) -> Self {
         let mut live = std::collections::BTreeSet::new();
         live.insert(server_id.clone());
         Self {
@@ -112,7 +131,69 @@ impl Registry {
             scheduler,
             live_servers: RwLock::new(live),
             started: Instant::now(),
+            recorder,
+            record_dir,
+            replays: Mutex::new(BTreeMap::new()),
         }
+    }
+
+    /// Open a new session file for a hosted simulation, named by its id and the UTC time.
+    fn open_recording(&self, h: &Hosted) -> Result<Recording, RegistryError> {
+        let dir = &self.record_dir;
+        std::fs::create_dir_all(dir)
+            .map_err(|e| RegistryError::Recording(format!("record directory {}: {e}", dir.display())))?;
+        let stamp = utc_stamp(wall_ns() / 1_000_000_000);
+        let mut path = dir.join(format!("{}-{stamp}.mcap", h.id));
+        let mut k = 2;
+        while path.exists() {
+            path = dir.join(format!("{}-{stamp}-{k}.mcap", h.id));
+            k += 1;
+        }
+        let info = SessionInfo {
+            sim_id: h.id.clone(),
+            server_id: self.server_id.clone(),
+            scenario_json: h.scenario.to_json(),
+            step_hz: h.sim().step_hz(),
+        };
+        let file = SessionFile::create(&path, &info, h.sim().model().clone())
+            .map_err(|e| RegistryError::Recording(e.to_string()))?;
+        self.recorder.attach(file).map_err(|e| RegistryError::Recording(e.to_string()))
+    }
+
+    /// Start recording a running simulation; returns the file name.
+    pub fn start_recording(&self, id: &str) -> Result<String, RegistryError> {
+        let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
+        let mut h = entry.hosted.lock();
+        if let Some(r) = h.recording() {
+            return Err(RegistryError::Conflict(format!("simulation {id} is already recording to {}", r.name())));
+        }
+        let rec = self.open_recording(&h)?;
+        let name = rec.name();
+        h.start_recording(rec);
+        let ev = h.event(EventKind::Recording, format!("recording to {name}"), "start");
+        h.record_event(&ev);
+        drop(h);
+        entry.publish_event(&ev);
+        Ok(name)
+    }
+
+    /// Stop recording: the file gets its summary and index; returns the file name.
+    pub fn stop_recording(&self, id: &str) -> Result<String, RegistryError> {
+        let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
+        let (rec, ev) = {
+            let mut h = entry.hosted.lock();
+            let Some(name) = h.recording().map(Recording::name) else {
+                return Err(RegistryError::Conflict(format!("simulation {id} is not recording")));
+            };
+            let ev = h.event(EventKind::Recording, format!("recording to {name} stopped"), "stop");
+            h.record_event(&ev);
+            (h.take_recording(), ev)
+        };
+        entry.publish_event(&ev);
+        let rec = rec.ok_or_else(|| RegistryError::Conflict(format!("simulation {id} is not recording")))?;
+        let name = rec.name();
+        rec.close(CLOSE_TIMEOUT).map_err(RegistryError::Recording)?;
+        Ok(name)
     }
 
     pub fn get(&self, id: &str) -> Option<Arc<Entry>> {
@@ -166,7 +247,12 @@ impl Registry {
         }
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("{}-{n}", self.server_id);
-        let hosted = Hosted::new(id.clone(), scenario)?;
+        let record = scenario.record == Some(true);
+        let mut hosted = Hosted::new(id.clone(), scenario)?;
+        if record {
+            let rec = self.open_recording(&hosted)?;
+            hosted.start_recording(rec);
+        }
         let bus = |e: zenoh::Error| RegistryError::Bus(e.to_string());
         // Not express: at hundreds of simulations, batching is what keeps the bus cheap.
         let state_pub = self.session.declare_publisher(keys::state(&id)).wait().map_err(bus)?;
@@ -174,6 +260,7 @@ impl Registry {
         let token = self.session.liveliness().declare_token(keys::sim_root(&id)).wait().map_err(bus)?;
         let scheduled = hosted.is_scheduled();
         let created = hosted.event(EventKind::Created, format!("created from scenario {:?}", hosted.scenario.name), "");
+        hosted.record_event(&created);
         let entry = Arc::new(Entry {
             id: id.clone(),
             hosted: Mutex::new(hosted),
@@ -215,8 +302,19 @@ impl Registry {
     pub fn delete(&self, id: &str) -> Result<(), RegistryError> {
         let entry = self.sims.write().remove(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
         entry.deleted.store(true, Ordering::Release);
-        let ev = entry.hosted.lock().event(EventKind::Deleted, "deleted", "");
+        let (ev, rec) = {
+            let mut h = entry.hosted.lock();
+            let ev = h.event(EventKind::Deleted, "deleted", "");
+            h.record_event(&ev);
+            (ev, h.take_recording())
+        };
         entry.publish_event(&ev);
+        if let Some(rec) = rec {
+            let name = rec.name();
+            if let Err(e) = rec.close(CLOSE_TIMEOUT) {
+                tracing::error!(sim = %id, "closing recording {name}: {e}");
+            }
+        }
         tracing::info!(sim = %id, "deleted");
         Ok(())
     }
@@ -228,9 +326,13 @@ impl Registry {
         let mut h = entry.hosted.lock();
         let mut out = StepOutput::default();
         match op {
-            Control::Pause => out.events.extend(h.pause()),
+            Control::Pause => {
+                out.events.extend(h.pause());
+                h.record_out(&out);
+            }
             Control::Resume => {
                 out.events.extend(h.resume(now));
+                h.record_out(&out);
                 if h.is_scheduled() && !entry.queued.swap(true, Ordering::AcqRel) {
                     self.scheduler.schedule(entry.clone());
                 }
@@ -238,6 +340,7 @@ impl Registry {
             Control::Reset => {
                 out.events.push(h.reset(now));
                 out.state = Some(h.state_message());
+                h.record_out(&out);
                 if h.is_scheduled() && !entry.queued.swap(true, Ordering::AcqRel) {
                     self.scheduler.schedule(entry.clone());
                 }
@@ -276,7 +379,10 @@ impl Registry {
                     out.state = Some(h.state_message());
                 }
             }
-            Control::SetRealTimeFactor(rtf) => out.events.push(h.set_real_time_factor(rtf, now)?),
+            Control::SetRealTimeFactor(rtf) => {
+                out.events.push(h.set_real_time_factor(rtf, now)?);
+                h.record_out(&out);
+            }
         }
         let info = h.info(&self.server_id);
         drop(h);
@@ -284,8 +390,40 @@ impl Registry {
         Ok(info)
     }
 
+    /// Replay a recording of the record directory (`name` checked by the caller).
+    pub fn start_replay(
+        &self,
+        name: &str,
+        opts: crate::replay::ReplayOptions,
+    ) -> Result<(String, String, usize), RegistryError> {
+        let path = self.record_dir.join(name);
+        if !path.is_file() {
+            return Err(RegistryError::NotFound(format!("recording {name}")));
+        }
+        let rec =
+            crate::session_file::RecordedSession::read(&path).map_err(|e| RegistryError::Conflict(e.to_string()))?;
+        let replay = crate::replay::Replay::start(&self.session, &rec, opts)
+            .map_err(|e| RegistryError::Conflict(e.to_string()))?;
+        let out = (replay.sim_id.clone(), replay.replay_id.clone(), replay.messages);
+        self.replays.lock().insert(replay.sim_id.clone(), replay);
+        Ok(out)
+    }
+
+    pub fn stop_replay(&self, sim_id: &str) -> Result<(), RegistryError> {
+        let replay = self.replays.lock().remove(sim_id);
+        match replay {
+            Some(mut r) => {
+                r.stop();
+                Ok(())
+            }
+            None => Err(RegistryError::NotFound(sim_id.to_owned())),
+        }
+    }
+
     /// Delete everything (shutdown).
     pub fn clear(&self) {
+        let replays = std::mem::take(&mut *self.replays.lock());
+        drop(replays);
         let all: Vec<_> = std::mem::take(&mut *self.sims.write()).into_values().collect();
         for e in all {
             e.deleted.store(true, Ordering::Release);

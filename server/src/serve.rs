@@ -1,6 +1,7 @@
 //! `usmd serve`: one entry point `run(config, shutdown)`. The binary passes SIGINT/SIGTERM,
 //! tests pass a oneshot. Order on shutdown: stop accepting HTTP, stop the scheduler after
-//! the current steps, drop the simulations (their liveliness tokens go), close Zenoh.
+//! the current steps, finish every open recording, drop the simulations (their liveliness
+//! tokens go), close Zenoh.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -27,7 +28,15 @@ pub async fn run(
     let zc = config.zenoh()?;
     let session = zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
     let scheduler = Scheduler::new(config.workers).context("starting the scheduler")?;
-    let registry = Arc::new(Registry::new(config.server_id.clone(), config.limits, session.clone(), scheduler));
+    let recorder = crate::record::Recorder::start().context("starting the recorder")?;
+    let registry = Arc::new(Registry::new(
+        config.server_id.clone(),
+        config.limits,
+        session.clone(),
+        scheduler,
+        recorder.clone(),
+        config.record_dir.clone(),
+    ));
     let bus = crate::bus::declare(&registry)?;
     let listener =
         tokio::net::TcpListener::bind(config.http).await.with_context(|| format!("binding {}", config.http))?;
@@ -51,6 +60,9 @@ pub async fn run(
     let timeout = Duration::from_secs_f64(config.shutdown_timeout_s);
     let reg = registry.clone();
     tokio::task::spawn_blocking(move || reg.scheduler.stop(timeout)).await.ok();
+    // Every open recording gets its summary and index before the process exits.
+    let rec = recorder.clone();
+    tokio::task::spawn_blocking(move || rec.stop(timeout)).await.ok();
     registry.clear();
     drop(bus);
     drop(registry);

@@ -10,7 +10,7 @@ fn scenario(name: &str) -> Scenario {
 }
 
 fn case(k: u32) -> Summary {
-    let s = run(&scenario(&format!("paper-case-{k}.json")), None, None, false).unwrap();
+    let s = run(&scenario(&format!("paper-case-{k}.json")), None, None, false, None).unwrap();
     eprintln!("{s}\n");
     s
 }
@@ -52,7 +52,7 @@ fn section_4_claims() {
 fn csv_has_the_documented_columns_and_rows() {
     let s = scenario("paper-case-1.json");
     let mut out = Vec::new();
-    let summary = run(&s, Some(0.5), Some(&mut out), false).unwrap();
+    let summary = run(&s, Some(0.5), Some(&mut out), false, None).unwrap();
     let text = String::from_utf8(out).unwrap();
     let mut lines = text.lines();
     let header = lines.next().unwrap();

@@ -2,6 +2,7 @@
 //! End-to-end: real `usmd serve` processes on loopback, driven over HTTP and Zenoh.
 
 mod harness;
+mod recording;
 
 use std::time::{Duration, Instant};
 
@@ -170,7 +171,7 @@ fn server_mode_lockstep_matches_usmd_run_csv() {
     // The batch runner on the same scenario (without the server-only fields).
     let batch = usm_core::Scenario::from_json(&scenario_text("paper-case-1.json")).unwrap();
     let mut csv = Vec::new();
-    usm_server::batch::run(&batch, Some(f64::from(steps) / 100.0), Some(&mut csv), false).unwrap();
+    usm_server::batch::run(&batch, Some(f64::from(steps) / 100.0), Some(&mut csv), false, None).unwrap();
     let text = String::from_utf8(csv).unwrap();
     let rows: Vec<Vec<f64>> =
         text.lines().skip(1).map(|l| l.split(',').map(|x| x.parse().unwrap()).collect()).collect();

@@ -1,0 +1,573 @@
+//! Recording sessions to MCAP.
+//!
+//! One file per simulation session. Channels: one per Zenoh key of the simulation (state,
+//! each command key, events) with protobuf encoding and the `usm.v1` FileDescriptorSet as
+//! schema, plus Foxglove's `foxglove.SceneUpdate` (a box per link, an arrow per effector
+//! force) and `foxglove.FrameTransforms` (world -> each link), so that Foxglove shows the
+//! robot with no set-up. Log time = simulation time of the step; publish time = wall time.
+//! Metadata records carry the scenario and the server version.
+//!
+//! Commands are recorded as they were applied: with the simulation time of the step they
+//! took effect at (the state they were applied to). Watchdog trips are recorded as events
+//! (key `trip`), announced or not, so that a session can be re-simulated exactly.
+//!
+//! Crash safety: the writer does not seek (each chunk is written whole when it closes) and a
+//! chunk is closed and flushed to the OS at least every [`FLUSH_INTERVAL`]: after a
+//! `kill -9`, a non-seeking reader sees everything up to the last flush, and
+//! `usmd recover` rewrites the file with a summary and index. A clean finish writes both.
+//!
+//! The recorder never blocks stepping: hosted simulations hand messages to one recorder
+//! thread through a bounded queue ([`QUEUE_CAPACITY`]); when it is full the message is
+//! dropped, counted in the simulation's status, and an event saying how many were lost is
+//! written into the file before the next message that gets through.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use foxglove::Encode as _;
+use mcap::write::NoSeek;
+use parking_lot::Mutex;
+use usm_core::kinematics::LinkFrames;
+use usm_core::model::Model;
+use usm_proto::v1::{self, EventKind};
+use usm_proto::Message;
+
+use crate::keys;
+
+/// The recording format, in the session metadata. Readers refuse other major versions.
+pub const FORMAT: &str = "usm-recording/1";
+/// Metadata record with the scenario JSON (`json`).
+pub const SCENARIO_METADATA: &str = "usm.scenario";
+/// Metadata record with the session facts (format, server version, sim id, ...).
+pub const SESSION_METADATA: &str = "usm.session";
+/// Messages the recorder thread may have queued before new ones are dropped.
+pub const QUEUE_CAPACITY: usize = 65_536;
+/// Longest time a recorded message waits in memory before it is in the file.
+pub const FLUSH_INTERVAL: Duration = Duration::from_millis(250);
+/// Uncompressed chunk size at which a chunk is closed early.
+const CHUNK_BYTES: u64 = 1 << 20;
+
+/// The recorded channels that mirror Zenoh keys.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Topic {
+    State,
+    Effectors,
+    Joints,
+    Wrench,
+    Events,
+}
+
+impl Topic {
+    pub const ALL: [Topic; 5] = [Topic::State, Topic::Effectors, Topic::Joints, Topic::Wrench, Topic::Events];
+
+    /// The protobuf message type of the channel.
+    pub fn schema(self) -> &'static str {
+        match self {
+            Self::State => "usm.v1.State",
+            Self::Effectors => "usm.v1.EffectorCommand",
+            Self::Joints => "usm.v1.JointCommand",
+            Self::Wrench => "usm.v1.WrenchCommand",
+            Self::Events => "usm.v1.Event",
+        }
+    }
+
+    /// The key suffix after `usm/v1/sims/{id}/`.
+    pub fn suffix(self) -> &'static str {
+        match self {
+            Self::State => "state",
+            Self::Effectors => "cmd/effectors",
+            Self::Joints => "cmd/joints",
+            Self::Wrench => "cmd/wrench",
+            Self::Events => "events",
+        }
+    }
+
+    pub fn key(self, sim_id: &str) -> String {
+        format!("{}/{}", keys::sim_root(sim_id), self.suffix())
+    }
+
+    pub fn from_suffix(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|t| t.suffix() == s)
+    }
+
+    fn index(self) -> usize {
+        match self {
+            Self::State => 0,
+            Self::Effectors => 1,
+            Self::Joints => 2,
+            Self::Wrench => 3,
+            Self::Events => 4,
+        }
+    }
+}
+
+/// Topic of the Foxglove scene channel (relative to the simulation's key root).
+pub const SCENE_SUFFIX: &str = "foxglove/scene";
+/// Topic of the Foxglove transforms channel.
+pub const TF_SUFFIX: &str = "foxglove/tf";
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("{path}: MCAP: {source}")]
+    Mcap { path: String, source: mcap::McapError },
+    #[error("the recorder has stopped")]
+    Stopped,
+}
+
+/// What a session file says about itself.
+#[derive(Debug, Clone)]
+pub struct SessionInfo {
+    pub sim_id: String,
+    pub server_id: String,
+    pub scenario_json: String,
+    pub step_hz: u32,
+}
+
+/// Simulation time of a step in nanoseconds (exact for integer step rates).
+pub fn log_time_ns(step: u64, step_hz: u32) -> u64 {
+    let ns = u128::from(step) * 1_000_000_000 / u128::from(step_hz.max(1));
+    u64::try_from(ns).unwrap_or(u64::MAX)
+}
+
+pub fn wall_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+        .unwrap_or(0)
+}
+
+/// `YYYYmmddTHHMMSSZ` for a Unix time in seconds (UTC), for file names.
+pub fn utc_stamp(unix_s: u64) -> String {
+    let days = i64::try_from(unix_s / 86_400).unwrap_or(0);
+    let secs = unix_s % 86_400;
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z", secs / 3600, secs % 3600 / 60, secs % 60)
+}
+
+/// One open MCAP session file.
+pub struct SessionFile {
+    path: PathBuf,
+    writer: mcap::Writer<NoSeek<BufWriter<File>>>,
+    channels: [u16; 5],
+    scene: u16,
+    tf: u16,
+    model: Arc<Model>,
+    frames: LinkFrames,
+    sequence: u32,
+    last_flush: Instant,
+    unflushed: bool,
+    /// Losses already written into the file as an event.
+    loss_written: u64,
+    sim_id: String,
+}
+
+impl std::fmt::Debug for SessionFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SessionFile").field("path", &self.path).field("sequence", &self.sequence).finish()
+    }
+}
+
+impl SessionFile {
+    /// Create the file and write the header, schemas, channels and metadata.
+    pub fn create(path: &Path, info: &SessionInfo, model: Arc<Model>) -> Result<Self, RecordError> {
+        let p = path.display().to_string();
+        let io = |source| RecordError::Io { path: p.clone(), source };
+        let mc = |source| RecordError::Mcap { path: p.clone(), source };
+        let file = File::create(path).map_err(io)?;
+        let options = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(CHUNK_BYTES))
+            .disable_seeking(true)
+            .library(format!("usmd {}", env!("CARGO_PKG_VERSION")))
+            .profile("");
+        let mut writer = options.create(NoSeek::new(BufWriter::new(file))).map_err(mc)?;
+        let no_meta = BTreeMap::new();
+        let mut channels = [0u16; 5];
+        for t in Topic::ALL {
+            let schema = writer.add_schema(t.schema(), "protobuf", usm_proto::FILE_DESCRIPTOR_SET).map_err(mc)?;
+            channels[t.index()] = writer.add_channel(schema, &t.key(&info.sim_id), "protobuf", &no_meta).map_err(mc)?;
+        }
+        let fox = |writer: &mut mcap::Writer<_>, schema: Option<foxglove::Schema>, suffix: &str| {
+            let s = schema.map_or(Ok(0), |s| writer.add_schema(&s.name, &s.encoding, &s.data))?;
+            writer.add_channel(s, &format!("{}/{suffix}", keys::sim_root(&info.sim_id)), "protobuf", &no_meta)
+        };
+        let scene = fox(&mut writer, foxglove::messages::SceneUpdate::get_schema(), SCENE_SUFFIX).map_err(mc)?;
+        let tf = fox(&mut writer, foxglove::messages::FrameTransforms::get_schema(), TF_SUFFIX).map_err(mc)?;
+        let meta = |name: &str, pairs: &[(&str, String)]| mcap::records::Metadata {
+            name: name.to_owned(),
+            metadata: pairs.iter().map(|(k, v)| ((*k).to_owned(), v.clone())).collect(),
+        };
+        writer.write_metadata(&meta(SCENARIO_METADATA, &[("json", info.scenario_json.clone())])).map_err(mc)?;
+        writer
+            .write_metadata(&meta(
+                SESSION_METADATA,
+                &[
+                    ("format", FORMAT.to_owned()),
+                    ("server_version", env!("CARGO_PKG_VERSION").to_owned()),
+                    ("server_id", info.server_id.clone()),
+                    ("sim_id", info.sim_id.clone()),
+                    ("step_hz", info.step_hz.to_string()),
+                    ("started_utc", utc_stamp(wall_ns() / 1_000_000_000)),
+                ],
+            ))
+            .map_err(mc)?;
+        writer.flush().map_err(mc)?;
+        let n = model.link_count();
+        Ok(Self {
+            path: path.to_owned(),
+            writer,
+            channels,
+            scene,
+            tf,
+            model,
+            frames: LinkFrames::with_links(n),
+            sequence: 0,
+            last_flush: Instant::now(),
+            unflushed: false,
+            loss_written: 0,
+            sim_id: info.sim_id.clone(),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> RecordError {
+        RecordError::Mcap { path: self.path.display().to_string(), source }
+    }
+
+    fn put(&mut self, channel: u16, log_ns: u64, publish_ns: u64, data: &[u8]) -> Result<(), RecordError> {
+        self.sequence = self.sequence.wrapping_add(1);
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: self.sequence,
+            log_time: log_ns,
+            publish_time: publish_ns,
+        };
+        self.writer.write_to_known_channel(&header, data).map_err(|e| self.mcap_err(e))?;
+        self.unflushed = true;
+        Ok(())
+    }
+
+    /// Write one message; a state also gives the Foxglove scene and transforms. `lost` is
+    /// the sender's running count of dropped messages: new losses are written as an event
+    /// first.
+    pub fn write(
+        &mut self,
+        topic: Topic,
+        log_ns: u64,
+        publish_ns: u64,
+        data: &[u8],
+        lost: u64,
+    ) -> Result<(), RecordError> {
+        if lost > self.loss_written {
+            let ev = v1::Event {
+                sim_id: self.sim_id.clone(),
+                kind: EventKind::Recording as i32,
+                message: format!(
+                    "{} message(s) lost before this point: the recorder queue was full ({} lost in all)",
+                    lost - self.loss_written,
+                    lost
+                ),
+                key: "loss".into(),
+                time_s: log_ns as f64 * 1e-9,
+                wall_time_ns: i64::try_from(publish_ns).unwrap_or(i64::MAX),
+                ..Default::default()
+            };
+            self.loss_written = lost;
+            self.put(self.channels[Topic::Events.index()], log_ns, publish_ns, &ev.encode_to_vec())?;
+        }
+        self.put(self.channels[topic.index()], log_ns, publish_ns, data)?;
+        if topic == Topic::State {
+            if let Ok(state) = v1::State::decode(data) {
+                self.write_scene(&state, log_ns, publish_ns)?;
+            }
+        }
+        Ok(())
+    }
+
+    fn write_scene(&mut self, s: &v1::State, log_ns: u64, publish_ns: u64) -> Result<(), RecordError> {
+        use foxglove::messages as fg;
+        let n = self.model.link_count();
+        if s.psi.len() != n {
+            return Ok(());
+        }
+        let p = s.p_cm.map_or([0.0; 2], |v| [v.x, v.y]);
+        let zeros = vec![0.0; n];
+        self.frames.update(&self.model, &s.psi, p, &zeros, [0.0; 2]);
+        let stamp = fg::Timestamp::new(
+            u32::try_from(log_ns / 1_000_000_000).unwrap_or(u32::MAX),
+            u32::try_from(log_ns % 1_000_000_000).unwrap_or(0),
+        );
+        let yaw = |a: f64| fg::Quaternion { x: 0.0, y: 0.0, z: (a / 2.0).sin(), w: (a / 2.0).cos() };
+        let point = |x: f64, y: f64| fg::Vector3 { x, y, z: 0.0 };
+        let mut cubes = Vec::with_capacity(n);
+        let mut transforms = Vec::with_capacity(n);
+        for i in 0..n {
+            let [x, y] = self.frames.position_m[i];
+            let l = self.model.links[i].half_length_m;
+            // Links are drawn as boxes 2 l long and l / 2 wide; the head (last link) in orange.
+            let color = if i + 1 == n {
+                fg::Color { r: 1.0, g: 0.55, b: 0.1, a: 1.0 }
+            } else {
+                fg::Color { r: 0.2, g: 0.5, b: 0.9, a: 1.0 }
+            };
+            cubes.push(fg::CubePrimitive {
+                pose: Some(fg::Pose { position: Some(point(x, y)), orientation: Some(yaw(s.psi[i])) }),
+                size: Some(fg::Vector3 { x: 2.0 * l, y: 0.5 * l, z: 0.5 * l }),
+                color: Some(color),
+            });
+            transforms.push(fg::FrameTransform {
+                timestamp: Some(stamp),
+                parent_frame_id: "world".into(),
+                child_frame_id: format!("link_{}", i + 1),
+                translation: Some(point(x, y)),
+                rotation: Some(yaw(s.psi[i])),
+            });
+        }
+        // Effector forces as arrows from the link centre, 0.1 m per newton.
+        let mut arrows = Vec::new();
+        for (e, f) in self.model.effectors.iter().zip(&s.effector_forces) {
+            if f.abs() < 1e-9 || e.link >= n {
+                continue;
+            }
+            let [x, y] = self.frames.position_m[e.link];
+            let dir = s.psi[e.link] + e.angle_rad + if *f < 0.0 { std::f64::consts::PI } else { 0.0 };
+            let length = 0.1 * f.abs();
+            arrows.push(fg::ArrowPrimitive {
+                pose: Some(fg::Pose { position: Some(point(x, y)), orientation: Some(yaw(dir)) }),
+                shaft_length: 0.8 * length,
+                shaft_diameter: 0.01,
+                head_length: 0.2 * length,
+                head_diameter: 0.025,
+                color: Some(fg::Color { r: 0.9, g: 0.1, b: 0.1, a: 1.0 }),
+            });
+        }
+        let scene = fg::SceneUpdate {
+            deletions: Vec::new(),
+            entities: vec![fg::SceneEntity {
+                timestamp: Some(stamp),
+                frame_id: "world".into(),
+                id: "usm".into(),
+                cubes,
+                arrows,
+                ..Default::default()
+            }],
+        };
+        // Both are prost messages: encoding cannot fail.
+        self.put(self.scene, log_ns, publish_ns, &scene.encode_to_vec())?;
+        let tf = fg::FrameTransforms { transforms };
+        self.put(self.tf, log_ns, publish_ns, &tf.encode_to_vec())
+    }
+
+    /// Close the current chunk and hand everything to the OS when the interval has passed.
+    pub fn flush_if_due(&mut self, now: Instant) -> Result<(), RecordError> {
+        if self.unflushed && now.duration_since(self.last_flush) >= FLUSH_INTERVAL {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    pub fn flush(&mut self) -> Result<(), RecordError> {
+        self.writer.flush().map_err(|e| self.mcap_err(e))?;
+        self.last_flush = Instant::now();
+        self.unflushed = false;
+        Ok(())
+    }
+
+    /// Write the summary and index, and close the file.
+    pub fn finish(mut self) -> Result<(), RecordError> {
+        self.writer.finish().map_err(|e| self.mcap_err(e))?;
+        let path = self.path.display().to_string();
+        let mut inner = self.writer.into_inner().into_inner();
+        inner.flush().map_err(|source| RecordError::Io { path: path.clone(), source })?;
+        inner.get_ref().sync_all().map_err(|source| RecordError::Io { path, source })
+    }
+}
+
+enum Job {
+    Open { id: u64, file: Box<SessionFile> },
+    Message { id: u64, topic: Topic, log_ns: u64, publish_ns: u64, data: Vec<u8>, lost: u64 },
+    Close { id: u64, done: std::sync::mpsc::Sender<Result<(), String>> },
+    Stop,
+}
+
+/// The recorder thread and its queue.
+#[derive(Debug)]
+pub struct Recorder {
+    tx: SyncSender<Job>,
+    thread: Mutex<Option<JoinHandle<()>>>,
+    next_id: std::sync::atomic::AtomicU64,
+}
+
+impl Recorder {
+    pub fn start() -> std::io::Result<Arc<Self>> {
+        let (tx, rx) = sync_channel(QUEUE_CAPACITY);
+        let thread = std::thread::Builder::new().name("usm-recorder".into()).spawn(move || run(&rx))?;
+        Ok(Arc::new(Self { tx, thread: Mutex::new(Some(thread)), next_id: std::sync::atomic::AtomicU64::new(1) }))
+    }
+
+    /// Hand a created session file to the recorder thread.
+    pub fn attach(&self, file: SessionFile) -> Result<Recording, RecordError> {
+        let id = self.next_id.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let path = file.path().to_owned();
+        self.tx.send(Job::Open { id, file: Box::new(file) }).map_err(|_| RecordError::Stopped)?;
+        Ok(Recording { id, path, tx: self.tx.clone(), lost: 0, blocking: false })
+    }
+
+    /// Like [`Recorder::attach`], but recording waits for queue space instead of dropping
+    /// (batch runs: nothing runs in real time there).
+    pub fn attach_blocking(&self, file: SessionFile) -> Result<Recording, RecordError> {
+        let mut r = self.attach(file)?;
+        r.blocking = true;
+        Ok(r)
+    }
+
+    /// Finish every open file and stop the thread (bounded by `timeout`).
+    pub fn stop(&self, timeout: Duration) {
+        let _ = self.tx.send(Job::Stop);
+        if let Some(t) = self.thread.lock().take() {
+            let end = Instant::now() + timeout;
+            while !t.is_finished() && Instant::now() < end {
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if t.is_finished() {
+                let _ = t.join();
+            } else {
+                tracing::warn!("the recorder did not finish its files in time");
+            }
+        }
+    }
+}
+
+/// A simulation's handle on its open recording.
+#[derive(Debug)]
+pub struct Recording {
+    id: u64,
+    path: PathBuf,
+    tx: SyncSender<Job>,
+    /// Messages dropped because the queue was full.
+    pub lost: u64,
+    blocking: bool,
+}
+
+impl Recording {
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The file name (what REST lists and serves).
+    pub fn name(&self) -> String {
+        self.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    }
+
+    /// Queue a message without blocking; a full queue drops it and counts the loss.
+    pub fn record(&mut self, topic: Topic, log_ns: u64, publish_ns: u64, data: Vec<u8>) {
+        let job = Job::Message { id: self.id, topic, log_ns, publish_ns, data, lost: self.lost };
+        if self.blocking {
+            if self.tx.send(job).is_err() {
+                self.lost += 1;
+            }
+            return;
+        }
+        match self.tx.try_send(job) {
+            Ok(()) => {}
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.lost += 1,
+        }
+    }
+
+    /// Finish the file (summary, index) and wait for it, at most `timeout`.
+    pub fn close(self, timeout: Duration) -> Result<(), String> {
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        self.tx.send(Job::Close { id: self.id, done: done_tx }).map_err(|_| "the recorder has stopped".to_owned())?;
+        done_rx
+            .recv_timeout(timeout)
+            .map_err(|_| format!("{}: not finished within {timeout:?}", self.path.display()))?
+    }
+}
+
+fn run(rx: &Receiver<Job>) {
+    let mut files: HashMap<u64, Box<SessionFile>> = HashMap::new();
+    let mut failed: HashMap<u64, String> = HashMap::new();
+    loop {
+        let job = rx.recv_timeout(FLUSH_INTERVAL / 4);
+        let now = Instant::now();
+        match job {
+            Ok(Job::Open { id, file }) => {
+                files.insert(id, file);
+            }
+            Ok(Job::Message { id, topic, log_ns, publish_ns, data, lost }) => {
+                if let Some(f) = files.get_mut(&id) {
+                    if let Err(e) = f.write(topic, log_ns, publish_ns, &data, lost) {
+                        tracing::error!("recording: {e}; this recording stops");
+                        failed.insert(id, e.to_string());
+                        files.remove(&id);
+                    }
+                }
+            }
+            Ok(Job::Close { id, done }) => {
+                let result = match files.remove(&id) {
+                    Some(f) => f.finish().map_err(|e| e.to_string()),
+                    None => Err(failed.remove(&id).unwrap_or_else(|| "no such open recording".into())),
+                };
+                let _ = done.send(result);
+            }
+            Ok(Job::Stop) | Err(RecvTimeoutError::Disconnected) => {
+                for (_, f) in files.drain() {
+                    let path = f.path().display().to_string();
+                    if let Err(e) = f.finish() {
+                        tracing::error!("finishing {path}: {e}");
+                    } else {
+                        tracing::info!("recording closed: {path}");
+                    }
+                }
+                return;
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+        }
+        for (id, f) in &mut files {
+            if let Err(e) = f.flush_if_due(now) {
+                tracing::error!("recording: {e}");
+                failed.insert(*id, e.to_string());
+            }
+        }
+        files.retain(|id, _| !failed.contains_key(id));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn utc_stamps() {
+        assert_eq!(utc_stamp(0), "19700101T000000Z");
+        assert_eq!(utc_stamp(951_782_400), "20000229T000000Z");
+        assert_eq!(utc_stamp(1_797_033_600 + 3_723), "20261212T010203Z");
+    }
+
+    #[test]
+    fn log_times_are_exact() {
+        assert_eq!(log_time_ns(1, 100), 10_000_000);
+        assert_eq!(log_time_ns(6000, 100), 60_000_000_000);
+        assert_eq!(log_time_ns(1, 3), 333_333_333);
+    }
+}

@@ -1,0 +1,444 @@
+//! Replay of recorded sessions over Zenoh, to the same subscribers that watch live runs.
+//!
+//! A replay publishes under `usm/v1/sims/{sim}.replay{tag}/...`: the recorded simulation's
+//! id with a replay tag, so that a live simulation and any number of replays of it coexist.
+//! States carry the replay id (`State.replay_id`) and the status `REPLAY`. Like a live
+//! simulation it has a liveliness token and `info` and `control` queryables (pause, resume,
+//! seek, set real-time factor = replay rate, reset = back to the start).
+//!
+//! Timing: the recorded log times (simulation time) scaled by the rate; where log time goes
+//! back (a reset in the session) the clock starts again from there. A recording that is not
+//! ours is replayed raw: every channel's bytes as they are, under `.../raw/{topic}`.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use parking_lot::{Condvar, Mutex};
+use usm_proto::v1::{self, ControlAction, SimStatus};
+use usm_proto::Message;
+use zenoh::Wait;
+
+use crate::keys;
+use crate::session_file::RecordedSession;
+
+/// Topics replayed when none are chosen: what live subscribers watch.
+pub const DEFAULT_TOPICS: [&str; 2] = ["state", "events"];
+
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    /// Speed relative to the recording (1 = as recorded).
+    pub rate: f64,
+    pub looped: bool,
+    /// Simulated time [s] to start and end at.
+    pub start_s: Option<f64>,
+    pub end_s: Option<f64>,
+    /// Key suffixes to replay (`state`, `events`, `cmd/effectors`, ..., `foxglove/scene`);
+    /// empty: [`DEFAULT_TOPICS`].
+    pub topics: Vec<String>,
+}
+
+impl Default for ReplayOptions {
+    fn default() -> Self {
+        Self { rate: 1.0, looped: false, start_s: None, end_s: None, topics: Vec::new() }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("rate: must be a finite number > 0 and <= 10000, got {0}")]
+    Rate(f64),
+    #[error("start/end: {0}")]
+    Window(String),
+    #[error("{path}: nothing to replay ({why})")]
+    Nothing { path: String, why: String },
+    #[error("zenoh: {0}")]
+    Bus(String),
+}
+
+struct Control {
+    paused: bool,
+    rate: f64,
+    seek_s: Option<f64>,
+    restart: bool,
+    stop: bool,
+    finished: bool,
+    position_s: f64,
+    published: u64,
+}
+
+struct Shared {
+    ctl: Mutex<Control>,
+    wake: Condvar,
+}
+
+/// One outgoing message, prepared: its key and how to make its payload.
+struct Out {
+    key_index: usize,
+    log_ns: u64,
+    kind: OutKind,
+    data: Vec<u8>,
+}
+
+enum OutKind {
+    State,
+    Event,
+    Raw,
+}
+
+/// A running replay; dropping it stops it.
+pub struct Replay {
+    pub replay_id: String,
+    /// The id its keys use: `{recorded id}.replay{tag}`.
+    pub sim_id: String,
+    pub recorded_id: String,
+    pub file: String,
+    pub messages: usize,
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl std::fmt::Debug for Replay {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Replay").field("sim_id", &self.sim_id).field("file", &self.file).finish()
+    }
+}
+
+/// Zenoh keys cannot hold `*`, `$`, `?`, `#` or empty chunks.
+fn key_safe(topic: &str) -> String {
+    let cleaned: Vec<String> = topic
+        .split('/')
+        .filter(|c| !c.is_empty())
+        .map(|c| c.chars().map(|ch| if matches!(ch, '*' | '$' | '?' | '#') { '_' } else { ch }).collect())
+        .collect();
+    if cleaned.is_empty() {
+        "_".into()
+    } else {
+        cleaned.join("/")
+    }
+}
+
+fn random_tag() -> String {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::from_os_rng();
+    (0..6).map(|_| char::from(b"0123456789abcdef"[rng.random_range(0..16)])).collect()
+}
+
+/// Whether a simulation id names a replay (its keys are answered by the replay itself).
+pub fn is_replay_id(sim_id: &str) -> bool {
+    sim_id.contains(".replay")
+}
+
+impl Replay {
+    /// Prepare and start a replay of `rec` on `session`.
+    pub fn start(session: &zenoh::Session, rec: &RecordedSession, opts: ReplayOptions) -> Result<Self, ReplayError> {
+        if !(opts.rate.is_finite() && opts.rate > 0.0 && opts.rate <= 10_000.0) {
+            return Err(ReplayError::Rate(opts.rate));
+        }
+        if let (Some(a), Some(b)) = (opts.start_s, opts.end_s) {
+            if !(a.is_finite() && b.is_finite() && b >= a) {
+                return Err(ReplayError::Window(format!("end ({b} s) must not be before start ({a} s)")));
+            }
+        }
+        let path = rec.path.display().to_string();
+        let ours = rec.usm_session().is_ok();
+        let recorded_id = rec.sim_id().map_or_else(
+            || {
+                rec.path
+                    .file_stem()
+                    .map_or_else(|| "file".to_owned(), |s| key_safe(&s.to_string_lossy()).replace('/', "_"))
+            },
+            str::to_owned,
+        );
+        let tag = random_tag();
+        let replay_id = format!("replay{tag}");
+        let sim_id = format!("{recorded_id}.{replay_id}");
+        let topics: Vec<String> = if opts.topics.is_empty() {
+            DEFAULT_TOPICS.iter().map(|s| (*s).to_owned()).collect()
+        } else {
+            opts.topics.clone()
+        };
+        let prefix = format!("{}/", keys::sim_root(&recorded_id));
+        let (start_ns, end_ns) = (
+            opts.start_s.map_or(0, |s| (s.max(0.0) * 1e9) as u64),
+            opts.end_s.map_or(u64::MAX, |s| (s.max(0.0) * 1e9) as u64),
+        );
+        let mut key_names: Vec<String> = Vec::new();
+        let mut key_of: HashMap<String, usize> = HashMap::new();
+        let mut outs = Vec::new();
+        for m in &rec.messages {
+            if m.log_time_ns < start_ns || m.log_time_ns > end_ns {
+                continue;
+            }
+            let (suffix, kind) = if ours {
+                let Some(suffix) = m.topic.strip_prefix(&prefix) else { continue };
+                if !topics.iter().any(|t| t == suffix) {
+                    continue;
+                }
+                let kind = match suffix {
+                    "state" => OutKind::State,
+                    "events" => OutKind::Event,
+                    _ => OutKind::Raw,
+                };
+                (suffix.to_owned(), kind)
+            } else {
+                (format!("raw/{}", key_safe(&m.topic)), OutKind::Raw)
+            };
+            let key = format!("{}/{suffix}", keys::sim_root(&sim_id));
+            let n = key_names.len();
+            let key_index = *key_of.entry(key.clone()).or_insert(n);
+            if key_index == n {
+                key_names.push(key);
+            }
+            outs.push(Out { key_index, log_ns: m.log_time_ns, kind, data: m.data.clone() });
+        }
+        if outs.is_empty() {
+            return Err(ReplayError::Nothing {
+                path,
+                why: format!("no message on the topics {topics:?} in the chosen time window"),
+            });
+        }
+        let bus = |e: zenoh::Error| ReplayError::Bus(e.to_string());
+        let mut publishers = Vec::new();
+        for k in &key_names {
+            publishers.push(session.declare_publisher(k.clone()).wait().map_err(bus)?);
+        }
+        let token = session.liveliness().declare_token(keys::sim_root(&sim_id)).wait().map_err(bus)?;
+        let shared = Arc::new(Shared {
+            ctl: Mutex::new(Control {
+                paused: false,
+                rate: opts.rate,
+                seek_s: None,
+                restart: false,
+                stop: false,
+                finished: false,
+                position_s: 0.0,
+                published: 0,
+            }),
+            wake: Condvar::new(),
+        });
+        let info = {
+            let shared = shared.clone();
+            let (sim_id, replay_id, recorded_id) = (sim_id.clone(), replay_id.clone(), recorded_id.clone());
+            let scenario_json = rec.usm_session().map(|(j, _)| j.to_owned()).unwrap_or_default();
+            move || {
+                let c = shared.ctl.lock();
+                let status = if c.finished {
+                    SimStatus::Finished
+                } else if c.paused {
+                    SimStatus::Paused
+                } else {
+                    SimStatus::Replay
+                };
+                v1::SimInfo {
+                    sim_id: sim_id.clone(),
+                    name: format!("replay of {recorded_id}"),
+                    status: status as i32,
+                    real_time_factor: c.rate,
+                    time_s: c.position_s,
+                    step: c.published,
+                    scenario_json: scenario_json.clone(),
+                    replay_id: replay_id.clone(),
+                    replay_of: recorded_id.clone(),
+                    ..Default::default()
+                }
+            }
+        };
+        let info = Arc::new(info);
+        let i2 = info.clone();
+        let info_q = session
+            .declare_queryable(keys::info(&sim_id))
+            .callback(move |q| {
+                let _ = q.reply(q.key_expr().clone(), i2().encode_to_vec()).wait();
+            })
+            .wait()
+            .map_err(bus)?;
+        let s2 = shared.clone();
+        let control_q = session
+            .declare_queryable(keys::control(&sim_id))
+            .callback(move |q| {
+                let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let reply = match control(&s2, &payload) {
+                    Ok(()) => v1::ControlReply { ok: true, error: String::new(), info: Some(info()) },
+                    Err(e) => v1::ControlReply { ok: false, error: e, info: None },
+                };
+                let _ = q.reply(q.key_expr().clone(), reply.encode_to_vec()).wait();
+            })
+            .wait()
+            .map_err(bus)?;
+        let messages = outs.len();
+        let t = shared.clone();
+        let (sid, rid) = (sim_id.clone(), replay_id.clone());
+        let looped = opts.looped;
+        let thread = std::thread::Builder::new()
+            .name("usm-replay".into())
+            .spawn(move || {
+                // The declarations live as long as the replay runs.
+                let _keep = (token, info_q, control_q);
+                run(&t, &outs, &publishers, &sid, &rid, looped);
+            })
+            .map_err(|e| ReplayError::Bus(e.to_string()))?;
+        Ok(Self { replay_id, sim_id, recorded_id, file: path, messages, shared, thread: Some(thread) })
+    }
+
+    pub fn is_finished(&self) -> bool {
+        self.shared.ctl.lock().finished
+    }
+
+    pub fn position_s(&self) -> f64 {
+        self.shared.ctl.lock().position_s
+    }
+
+    pub fn published(&self) -> u64 {
+        self.shared.ctl.lock().published
+    }
+
+    /// Wait until the replay has finished (not looping), at most `timeout`.
+    pub fn wait(&self, timeout: Duration) -> bool {
+        let end = Instant::now() + timeout;
+        let mut c = self.shared.ctl.lock();
+        while !c.finished {
+            if self.shared.wake.wait_until(&mut c, end).timed_out() {
+                return c.finished;
+            }
+        }
+        true
+    }
+
+    pub fn stop(&mut self) {
+        self.shared.ctl.lock().stop = true;
+        self.shared.wake.notify_all();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Replay {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+fn control(s: &Shared, payload: &[u8]) -> Result<(), String> {
+    let req: v1::ControlRequest = usm_proto::decode("ControlRequest", payload).map_err(|e| e.to_string())?;
+    let mut c = s.ctl.lock();
+    match ControlAction::try_from(req.action) {
+        Ok(ControlAction::Pause) => c.paused = true,
+        Ok(ControlAction::Resume) => c.paused = false,
+        Ok(ControlAction::Seek) => {
+            if !req.seek_time_s.is_finite() || req.seek_time_s < 0.0 {
+                return Err(format!("seek_time_s: must be a finite time >= 0 s, got {}", req.seek_time_s));
+            }
+            c.seek_s = Some(req.seek_time_s);
+        }
+        Ok(ControlAction::Reset) => c.restart = true,
+        Ok(ControlAction::SetRealTimeFactor) => {
+            let r = req.real_time_factor;
+            if !(r.is_finite() && r > 0.0 && r <= 10_000.0) {
+                return Err(format!("real_time_factor (the replay rate): must be > 0 and <= 10000, got {r}"));
+            }
+            c.rate = r;
+        }
+        Ok(ControlAction::Step) => return Err("a replay cannot be stepped; pause, seek or resume it".into()),
+        _ => return Err(format!("unknown control action {}", req.action)),
+    }
+    drop(c);
+    s.wake.notify_all();
+    Ok(())
+}
+
+fn run(
+    s: &Shared,
+    outs: &[Out],
+    publishers: &[zenoh::pubsub::Publisher<'static>],
+    sim_id: &str,
+    replay_id: &str,
+    looped: bool,
+) {
+    let mut i = 0usize;
+    // (wall instant, log time) that the pacing is measured from.
+    let mut base: Option<(Instant, u64)> = None;
+    loop {
+        let mut c = s.ctl.lock();
+        if c.stop {
+            return;
+        }
+        if let Some(t) = c.seek_s.take() {
+            let ns = (t * 1e9) as u64;
+            i = outs.iter().position(|o| o.log_ns >= ns).unwrap_or(outs.len());
+            base = None;
+            c.finished = false;
+        }
+        if std::mem::take(&mut c.restart) {
+            i = 0;
+            base = None;
+            c.finished = false;
+        }
+        if c.paused {
+            base = None;
+            s.wake.wait_for(&mut c, Duration::from_millis(200));
+            continue;
+        }
+        if i >= outs.len() {
+            if looped {
+                i = 0;
+                base = None;
+                continue;
+            }
+            c.finished = true;
+            s.wake.notify_all();
+            // Stay answerable (info says finished) until stopped, resumed by a seek or reset.
+            s.wake.wait_for(&mut c, Duration::from_millis(200));
+            continue;
+        }
+        let o = &outs[i];
+        let rate = c.rate;
+        let (t0, log0) = match base {
+            Some((t0, log0)) if o.log_ns >= log0 => (t0, log0),
+            // First message, after a pause/seek, or log time went back (a reset): restart here.
+            _ => {
+                let b = (Instant::now(), o.log_ns);
+                base = Some(b);
+                b
+            }
+        };
+        let due = t0 + Duration::from_secs_f64((o.log_ns - log0) as f64 * 1e-9 / rate);
+        let now = Instant::now();
+        if due > now {
+            // Woken early by a control request: re-evaluate.
+            s.wake.wait_until(&mut c, due);
+            continue;
+        }
+        c.position_s = o.log_ns as f64 * 1e-9;
+        c.published += 1;
+        drop(c);
+        let payload = match o.kind {
+            OutKind::State => match v1::State::decode(o.data.as_slice()) {
+                Ok(mut st) => {
+                    st.sim_id = sim_id.to_owned();
+                    st.replay_id = replay_id.to_owned();
+                    st.status = SimStatus::Replay as i32;
+                    st.publish_time_ns = i64::try_from(crate::record::wall_ns()).unwrap_or(i64::MAX);
+                    st.encode_to_vec()
+                }
+                Err(_) => o.data.clone(),
+            },
+            OutKind::Event => match v1::Event::decode(o.data.as_slice()) {
+                Ok(mut ev) => {
+                    ev.sim_id = sim_id.to_owned();
+                    ev.encode_to_vec()
+                }
+                Err(_) => o.data.clone(),
+            },
+            OutKind::Raw => o.data.clone(),
+        };
+        if let Some(p) = publishers.get(o.key_index) {
+            if let Err(e) = p.put(payload).wait() {
+                tracing::warn!("replay {sim_id}: publishing: {e}");
+            }
+        }
+        i += 1;
+    }
+}

@@ -1,0 +1,404 @@
+//! Recording to MCAP, re-simulation, crash recovery and replay, against real `usmd`
+//! processes (issue 4).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+use usm_proto::v1::{self, ControlAction, SimStatus};
+use usm_proto::Message;
+
+use crate::harness::*;
+
+const T: Duration = Duration::from_secs(10);
+
+/// A fresh directory under the target dir (no tempfile crate needed; removed first).
+fn scratch(name: &str) -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("rec-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn usmd(args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_usmd")).args(args).env("RUST_LOG", "warn").output().unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+fn only_file(dir: &Path) -> PathBuf {
+    let files: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    files.into_iter().next().unwrap()
+}
+
+/// Messages per topic and the metadata of a complete (indexed) file, with the mcap crate's
+/// summary-based reader.
+fn summary(path: &Path) -> mcap::read::Summary {
+    let bytes = std::fs::read(path).unwrap();
+    mcap::read::Summary::read(&bytes).unwrap().expect("a summary section (a properly closed file)")
+}
+
+fn topics(path: &Path) -> std::collections::BTreeMap<String, u64> {
+    let s = summary(path);
+    let stats = s.stats.expect("statistics");
+    s.channels
+        .values()
+        .map(|c| (c.topic.clone(), stats.channel_message_counts.get(&c.id).copied().unwrap_or(0)))
+        .collect()
+}
+
+#[test]
+fn a_lockstep_direct_session_is_recorded_and_resimulated_bit_for_bit() {
+    let dir = scratch("lockstep");
+    let server = Server::start("rec", &["--record-dir", dir.to_str().unwrap()]);
+    let z = client(&[&server.zenoh]);
+    let id = server
+        .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep", "record": true})));
+    assert!(server.sim(&id)["recording"].as_str().unwrap().starts_with(&format!("{id}-")));
+    let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{id}/state"));
+    std::thread::sleep(Duration::from_millis(300));
+    // Each command takes exactly one step in lockstep: wait for its state before the next.
+    let mut expected = 0u64;
+    for k in 0..40u64 {
+        let f = if k < 20 { vec![2.0, 0.4, -0.3] } else { vec![1.0, -0.4, 0.3] };
+        put(&z, &format!("usm/v1/sims/{id}/cmd/effectors"), &v1::EffectorCommand { forces: f });
+        expected += 1;
+        states.wait_for(T, |s| s.step == expected);
+        if k % 10 == 5 {
+            let q = vec![0.02 * k as f64; 15];
+            let cmd = v1::JointCommand { kind: v1::JointCommandKind::Setpoints as i32, values: q };
+            put(&z, &format!("usm/v1/sims/{id}/cmd/joints"), &cmd);
+            expected += 1;
+            states.wait_for(T, |s| s.step == expected);
+        }
+    }
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/stop"), None);
+    assert_eq!(s, 200, "{v}");
+    let name = v["recording"].as_str().unwrap().to_owned();
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/stop"), None);
+    assert_eq!(s, 409, "{v}");
+
+    // Listed and downloadable as it is on disk.
+    let (s, list) = server.request("GET", "/v1/recordings", None);
+    assert_eq!(s, 200);
+    let entry = list["recordings"].as_array().unwrap().iter().find(|r| r["name"] == name.as_str()).unwrap().clone();
+    assert_eq!(entry["open"], false);
+    let path = dir.join(&name);
+    let on_disk = std::fs::read(&path).unwrap();
+    assert_eq!(entry["size_bytes"].as_u64().unwrap(), on_disk.len() as u64);
+    let mut resp = ureq::get(format!("{}/v1/recordings/{name}", server.http)).call().unwrap();
+    let downloaded = resp.body_mut().with_config().limit(64 << 20).read_to_vec().unwrap();
+    assert_eq!(downloaded, on_disk);
+
+    // A channel per key, protobuf with our schemas, Foxglove's scene, metadata.
+    let t = topics(&path);
+    assert!(t[&format!("usm/v1/sims/{id}/state")] >= 45, "{t:?}");
+    assert_eq!(t[&format!("usm/v1/sims/{id}/cmd/effectors")], 40, "{t:?}");
+    assert_eq!(t[&format!("usm/v1/sims/{id}/cmd/joints")], 4, "{t:?}");
+    assert!(t[&format!("usm/v1/sims/{id}/foxglove/scene")] >= 45, "{t:?}");
+    assert!(
+        t.contains_key(&format!("usm/v1/sims/{id}/cmd/wrench")) && t.contains_key(&format!("usm/v1/sims/{id}/events"))
+    );
+    let sm = summary(&path);
+    let schemas: Vec<String> = sm.schemas.values().map(|s| s.name.clone()).collect();
+    for want in ["usm.v1.State", "usm.v1.Event", "foxglove.SceneUpdate", "foxglove.FrameTransforms"] {
+        assert!(schemas.iter().any(|s| s == want), "{schemas:?}");
+    }
+    assert!(sm.chunk_indexes.iter().all(|c| c.compression == "zstd"), "chunks compressed with zstd");
+    // Log time = simulation time of the step.
+    let bytes = std::fs::read(&path).unwrap();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic.ends_with("/state") {
+            let st = v1::State::decode(&*m.data).unwrap();
+            assert_eq!(m.log_time, st.step * 10_000_000);
+            assert!(m.publish_time > 1_700_000_000_000_000_000, "publish time is wall time");
+        }
+    }
+    let meta = usm_server::session_file::RecordedSession::read(&path).unwrap();
+    let (json, session) = meta.usm_session().unwrap();
+    assert!(json.contains("\"direct\""));
+    assert_eq!(session["server_version"], env!("CARGO_PKG_VERSION"));
+
+    // Re-simulation: the same states, bit for bit.
+    let (code, out, err) = usmd(&["run", "--from", path.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(out.contains("match bit for bit"), "{out}");
+    assert!(out.contains("44 recorded commands applied"), "{out}");
+
+    // A tampered copy is caught at the right step.
+    let tampered = dir.join("tampered.mcap");
+    rewrite_with(&path, &tampered, |topic, data| {
+        if !topic.ends_with("/state") {
+            return None;
+        }
+        let mut st = v1::State::decode(data).unwrap();
+        (st.step == 17).then(|| {
+            st.psi[3] += 1e-12;
+            st.encode_to_vec()
+        })
+    });
+    let (code, out, _) = usmd(&["run", "--from", tampered.to_str().unwrap()]);
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("first difference at step 17 in psi[3]"), "{out}");
+}
+
+/// Copy an MCAP file, replacing the payloads `edit` returns Some for.
+fn rewrite_with(src: &Path, dst: &Path, mut edit: impl FnMut(&str, &[u8]) -> Option<Vec<u8>>) {
+    let bytes = std::fs::read(src).unwrap();
+    let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
+    let rec = usm_server::session_file::RecordedSession::read(src).unwrap();
+    for (name, m) in &rec.metadata {
+        w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: m.clone() }).unwrap();
+    }
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let mut m = m.unwrap();
+        if let Some(d) = edit(&m.channel.topic, &m.data) {
+            m.data = std::borrow::Cow::Owned(d);
+        }
+        w.write(&m).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn a_realtime_session_with_watchdog_trips_resimulates_exactly() {
+    // Commands at wall-clock times, a silent client (watchdog), a reset: the recording
+    // says when each took effect, so the re-simulation is exact.
+    let dir = scratch("realtime");
+    let server = Server::start("rt", &["--record-dir", dir.to_str().unwrap()]);
+    let z = client(&[&server.zenoh]);
+    let id = server.create(&scenario_with(
+        "paper-case-1.json",
+        json!({"mode": "direct", "record": true, "watchdog_timeout": 0.15, "real_time_factor": 2.0}),
+    ));
+    let key = format!("usm/v1/sims/{id}/cmd/effectors");
+    for k in 0..12 {
+        put(&z, &key, &v1::EffectorCommand { forces: vec![1.5, 0.1 * k as f64, -0.2] });
+        std::thread::sleep(Duration::from_millis(23 + 7 * (k % 3)));
+    }
+    std::thread::sleep(Duration::from_millis(400)); // the watchdog trips
+    let q = v1::JointCommand { kind: v1::JointCommandKind::Setpoints as i32, values: vec![0.05; 15] };
+    put(&z, &format!("usm/v1/sims/{id}/cmd/joints"), &q);
+    put(&z, &key, &v1::EffectorCommand { forces: vec![-1.0, 0.5, 0.5] });
+    std::thread::sleep(Duration::from_millis(200));
+    let (s, _) = server.request("POST", &format!("/v1/sims/{id}/reset"), None);
+    assert_eq!(s, 200);
+    put(&z, &key, &v1::EffectorCommand { forces: vec![0.7, 0.0, 0.0] });
+    std::thread::sleep(Duration::from_millis(300));
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/stop"), None);
+    assert_eq!(s, 200, "{v}");
+    let path = dir.join(v["recording"].as_str().unwrap());
+    let (code, out, err) = usmd(&["run", "--from", path.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(out.contains("match bit for bit"), "{out}");
+    let rec = usm_server::session_file::RecordedSession::read(&path).unwrap();
+    let trips = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic.ends_with("/events"))
+        .filter_map(|m| v1::Event::decode(m.data.as_slice()).ok())
+        .filter(|e| e.key == "trip")
+        .count();
+    assert!(trips >= 2, "the watchdog tripped at the start and when the client went silent: {trips}");
+}
+
+#[test]
+fn sigterm_closes_recordings_and_a_killed_recording_is_recoverable() {
+    // SIGTERM: the file is complete (summary and index).
+    let dir = scratch("term");
+    let mut server = Server::start("term", &["--record-dir", dir.to_str().unwrap()]);
+    server.create(&scenario_with("paper-case-1.json", json!({"record": true})));
+    std::thread::sleep(Duration::from_millis(1200));
+    assert!(server.terminate().success());
+    let path = only_file(&dir);
+    assert!(topics(&path).values().sum::<u64>() > 100);
+
+    // kill -9: everything up to shortly before the kill is readable, and `usmd recover`
+    // makes a complete file of it that still re-simulates exactly.
+    let dir = scratch("kill");
+    let mut server = Server::start("kill", &["--record-dir", dir.to_str().unwrap()]);
+    server.create(&scenario_with("paper-case-1.json", json!({"record": true})));
+    std::thread::sleep(Duration::from_millis(1500));
+    let killed_at = usm_server::record::wall_ns();
+    server.child.kill().unwrap();
+    server.child.wait().unwrap();
+    let path = only_file(&dir);
+    let bytes = std::fs::read(&path).unwrap();
+    assert!(mcap::read::Summary::read(&bytes).is_err() || mcap::read::Summary::read(&bytes).unwrap().is_none());
+    let rec = usm_server::session_file::RecordedSession::read(&path).unwrap();
+    let last = rec.messages.iter().map(|m| m.publish_time_ns).max().unwrap();
+    assert!(
+        killed_at - last < 1_000_000_000,
+        "last readable message {} ms before the kill",
+        (killed_at - last) / 1_000_000
+    );
+    let fixed = dir.join("fixed.mcap");
+    let (code, out, err) = usmd(&["recover", path.to_str().unwrap(), "-o", fixed.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    assert_eq!(topics(&fixed).values().sum::<u64>() as usize, rec.messages.len());
+    let (code, out, err) = usmd(&["run", "--from", fixed.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(out.contains("match bit for bit"), "{out}");
+}
+
+#[test]
+fn bad_files_and_names_get_clear_errors() {
+    let dir = scratch("bad");
+    let readme = Path::new(env!("CARGO_MANIFEST_DIR")).join("../README.md");
+    let (code, _, err) = usmd(&["run", "--from", readme.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("README.md: not an MCAP file"), "{err}");
+    let (code, _, err) = usmd(&["run", "--from", "/nonexistent/x.mcap"]);
+    assert_eq!(code, 2);
+    assert!(err.contains("/nonexistent/x.mcap") && err.contains("No such file"), "{err}");
+    let good = dir.join("good.mcap");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
+    let (code, out, err) =
+        usmd(&["run", scenario.to_str().unwrap(), "--duration", "1", "--quiet", "--record", good.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &bytes[..100]).unwrap();
+    let (code, _, err) = usmd(&["run", "--from", cut.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("cut.mcap: truncated"), "{err}");
+    // A foreign MCAP file: refused for re-simulation, replayable raw.
+    let foreign = dir.join("foreign.mcap");
+    {
+        let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(&foreign).unwrap())).unwrap();
+        let ch = w.add_channel(0, "/camera/points", "json", &Default::default()).unwrap();
+        for k in 0..20u64 {
+            let header =
+                mcap::records::MessageHeader { channel_id: ch, sequence: 0, log_time: k * 50_000_000, publish_time: 0 };
+            w.write_to_known_channel(&header, format!("{{\"k\":{k}}}").as_bytes()).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let (code, _, err) = usmd(&["run", "--from", foreign.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(err.contains("not a usm-sim recording") && err.contains("replayed raw"), "{err}");
+
+    let server = Server::start("badrec", &["--record-dir", dir.to_str().unwrap()]);
+    for (path, status) in [
+        ("/v1/recordings/..%2F..%2Fetc%2Fpasswd", 400),
+        ("/v1/recordings/.hidden.mcap", 400),
+        ("/v1/recordings/good.txt", 400),
+        ("/v1/recordings/missing.mcap", 404),
+    ] {
+        let (s, v) = server.request("GET", path, None);
+        assert_eq!(s, status, "{path}: {v}");
+        assert!(v["detail"].is_string(), "{v}");
+    }
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "../../etc/passwd"}"#));
+    assert_eq!((s, v["field"].as_str()), (400, Some("recording")), "{v}");
+    std::fs::copy(&readme, dir.join("notmcap.mcap")).unwrap();
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "notmcap.mcap"}"#));
+    assert_eq!(s, 409, "{v}");
+    assert!(v["detail"].as_str().unwrap().contains("not an MCAP file"), "{v}");
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "good.mcap", "rate": -1}"#));
+    assert_eq!(s, 409, "{v}");
+    let z = client(&[&server.zenoh]);
+    let raw = zenoh::Wait::wait(z.declare_subscriber("usm/v1/sims/*/raw/**")).unwrap();
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "foreign.mcap", "rate": 0.5}"#));
+    assert_eq!(s, 201, "a foreign file replays raw: {v}");
+    let sample = raw.recv_timeout(T).unwrap().expect("a raw replayed message");
+    assert!(sample.key_expr().as_str().ends_with("/raw/camera/points"), "{}", sample.key_expr());
+    assert!(String::from_utf8(sample.payload().to_bytes().into_owned()).unwrap().starts_with("{\"k\":"));
+    let (s, _) = server.request("DELETE", &format!("/v1/replays/{}", v["id"].as_str().unwrap()), None);
+    assert_eq!(s, 204);
+    let (s, v) = server.request("POST", "/v1/sims/nope-1/recording/start", None);
+    assert_eq!(s, 404, "{v}");
+}
+
+#[test]
+fn replays_republish_sessions_under_a_replay_id_with_live_like_control() {
+    let dir = scratch("replay");
+    let file = dir.join("session.mcap");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
+    let (code, out, err) =
+        usmd(&["run", scenario.to_str().unwrap(), "--duration", "3", "--quiet", "--record", file.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    let server = Server::start("play", &["--record-dir", dir.to_str().unwrap()]);
+    let z = client(&[&server.zenoh]);
+
+    // From REST inside usmd serve.
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "session.mcap", "rate": 2.0}"#));
+    assert_eq!(s, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_owned();
+    assert!(id.starts_with("run-1.replay"), "{id}");
+    let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{id}/state"));
+    let first = states.next(T);
+    assert_eq!(first.sim_id, id);
+    assert_eq!(first.status, SimStatus::Replay as i32);
+    assert_eq!(first.replay_id, v["replay_id"].as_str().unwrap());
+    let t0 = Instant::now();
+    let later = states.wait_for(T, |s| s.step >= first.step + 40);
+    // 40 steps = 0.4 s of simulated time at rate 2: about 0.2 s.
+    let took = t0.elapsed().as_secs_f64();
+    assert!((0.12..1.5).contains(&took), "{took} s for 0.4 s simulated at rate 2");
+    assert!(later.time_s > first.time_s);
+    assert!(live_sims(&z).contains(&id));
+    let reply = control(&z, &id, ctl(ControlAction::Pause));
+    assert!(reply.ok, "{}", reply.error);
+    std::thread::sleep(Duration::from_millis(150));
+    states.drain();
+    assert!(states.rx.recv_timeout(Duration::from_millis(400)).is_err(), "paused: no states");
+    let reply = control(
+        &z,
+        &id,
+        v1::ControlRequest { action: ControlAction::Seek as i32, seek_time_s: 0.5, ..Default::default() },
+    );
+    assert!(reply.ok, "{}", reply.error);
+    let reply = control(&z, &id, ctl(ControlAction::Resume));
+    assert!(reply.ok);
+    let s = states.next(T);
+    assert!((0.49..0.6).contains(&s.time_s), "after the seek: {}", s.time_s);
+    let reply = control(&z, &id, ctl(ControlAction::Step));
+    assert!(!reply.ok && reply.error.contains("cannot be stepped"), "{}", reply.error);
+    let (s, list) = server.request("GET", "/v1/replays", None);
+    assert_eq!(s, 200);
+    assert_eq!(list.as_array().unwrap().len(), 1);
+    let (s, _) = server.request("DELETE", &format!("/v1/replays/{id}"), None);
+    assert_eq!(s, 204);
+
+    // From the command line, beside a live simulation of the same scenario.
+    let live = server.create(&scenario_text("paper-case-1.json"));
+    let mut child = Command::new(env!("CARGO_BIN_EXE_usmd"))
+        .args(["replay", file.to_str().unwrap(), "--rate", "4", "--start", "1", "--end", "2"])
+        .args(["--zenoh-connect", &server.zenoh])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut out, &mut line).unwrap();
+    let drain = std::thread::spawn(move || std::io::read_to_string(out).unwrap_or_default());
+    let replay_id = line.split(" as ").nth(1).and_then(|r| r.split_whitespace().next()).unwrap().to_owned();
+    let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{replay_id}/state"));
+    let live_states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{live}/state"));
+    let s = states.next(T);
+    assert!((1.0..=2.0).contains(&s.time_s), "{}", s.time_s);
+    assert!(live_states.next(T).replay_id.is_empty(), "the live simulation goes on beside the replay");
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(Instant::now() < deadline, "usmd replay did not finish");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success());
+    let rest = drain.join().unwrap();
+    assert!(rest.contains("replayed"), "{rest}");
+}
+
+fn ctl(action: ControlAction) -> v1::ControlRequest {
+    v1::ControlRequest { action: action as i32, ..Default::default() }
+}
