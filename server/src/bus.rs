@@ -78,7 +78,7 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
                         h.commands_rejected += 1;
                         h.event(
                             EventKind::CommandRejected,
-                            format!("unknown command key {rest:?}: use cmd/effectors, cmd/joints or cmd/wrench"),
+                            format!("unknown command key {rest:?}: use cmd/effectors, cmd/joints, cmd/actuation or cmd/wrench"),
                             &key,
                         )
                     };

@@ -26,6 +26,8 @@ pub enum CommandKind {
     Effectors,
     Joints,
     Wrench,
+    /// Effectors and joints at once.
+    Actuation,
 }
 
 impl CommandKind {
@@ -34,6 +36,7 @@ impl CommandKind {
             "effectors" => Some(Self::Effectors),
             "joints" => Some(Self::Joints),
             "wrench" => Some(Self::Wrench),
+            "actuation" => Some(Self::Actuation),
             _ => None,
         }
     }
@@ -42,6 +45,7 @@ impl CommandKind {
             Self::Effectors => "effectors",
             Self::Joints => "joints",
             Self::Wrench => "wrench",
+            Self::Actuation => "actuation",
         }
     }
 }
@@ -287,6 +291,7 @@ impl Hosted {
                     CommandKind::Effectors => Topic::Effectors,
                     CommandKind::Joints => Topic::Joints,
                     CommandKind::Wrench => Topic::Wrench,
+                    CommandKind::Actuation => Topic::Actuation,
                 };
                 self.record(topic, payload.to_vec());
                 self.last_command = Some(Instant::now());
@@ -340,20 +345,15 @@ impl Hosted {
                 let c: v1::JointCommand = decode("JointCommand", payload)?;
                 self.require_mode(RunMode::Direct, "joint")?;
                 check_values("values", &c.values, nj)?;
-                let hold = match v1::JointCommandKind::try_from(c.kind) {
-                    Ok(v1::JointCommandKind::Setpoints) => {
-                        if self.sim.controller().servo.is_none() {
-                            return Err(CommandError::Invalid(
-                                "joint setpoints need a joint_servo block in the scenario; send torques instead".into(),
-                            ));
-                        }
-                        JointHold::Setpoints(c.values)
-                    }
-                    Ok(v1::JointCommandKind::Torques) => JointHold::Torques(c.values),
-                    _ => {
-                        return Err(CommandError::Invalid(format!("kind {} is neither SETPOINTS nor TORQUES", c.kind)))
-                    }
-                };
+                self.joints = Some(self.joint_hold(c.kind, c.values)?);
+            }
+            CommandKind::Actuation => {
+                let c: v1::ActuationCommand = decode("ActuationCommand", payload)?;
+                self.require_mode(RunMode::Direct, "actuation")?;
+                check_values("forces", &c.forces, r)?;
+                check_values("joint_values", &c.joint_values, nj)?;
+                let hold = self.joint_hold(c.joint_kind, c.joint_values)?;
+                self.effectors = Some(c.forces);
                 self.joints = Some(hold);
             }
             CommandKind::Wrench => {
@@ -366,6 +366,21 @@ impl Hosted {
             }
         }
         Ok(())
+    }
+
+    fn joint_hold(&self, kind: i32, values: Vec<f64>) -> Result<JointHold, CommandError> {
+        match v1::JointCommandKind::try_from(kind) {
+            Ok(v1::JointCommandKind::Setpoints) => {
+                if self.sim.controller().servo.is_none() {
+                    return Err(CommandError::Invalid(
+                        "joint setpoints need a joint_servo block in the scenario; send torques instead".into(),
+                    ));
+                }
+                Ok(JointHold::Setpoints(values))
+            }
+            Ok(v1::JointCommandKind::Torques) => Ok(JointHold::Torques(values)),
+            _ => Err(CommandError::Invalid(format!("kind {kind} is neither SETPOINTS nor TORQUES"))),
+        }
     }
 
     /// The actuation of the next step in `wrench` and `direct` modes.
@@ -585,6 +600,7 @@ impl Hosted {
             recording_lost: self.recording_lost_before + self.recording.as_ref().map_or(0, |r| r.lost),
             replay_id: String::new(),
             replay_of: String::new(),
+            state: Some(self.state_message()),
         }
     }
 }

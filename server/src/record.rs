@@ -60,11 +60,13 @@ pub enum Topic {
     Effectors,
     Joints,
     Wrench,
+    Actuation,
     Events,
 }
 
 impl Topic {
-    pub const ALL: [Topic; 5] = [Topic::State, Topic::Effectors, Topic::Joints, Topic::Wrench, Topic::Events];
+    pub const ALL: [Topic; 6] =
+        [Topic::State, Topic::Effectors, Topic::Joints, Topic::Wrench, Topic::Actuation, Topic::Events];
 
     /// The protobuf message type of the channel.
     pub fn schema(self) -> &'static str {
@@ -73,6 +75,7 @@ impl Topic {
             Self::Effectors => "usm.v1.EffectorCommand",
             Self::Joints => "usm.v1.JointCommand",
             Self::Wrench => "usm.v1.WrenchCommand",
+            Self::Actuation => "usm.v1.ActuationCommand",
             Self::Events => "usm.v1.Event",
         }
     }
@@ -84,6 +87,7 @@ impl Topic {
             Self::Effectors => "cmd/effectors",
             Self::Joints => "cmd/joints",
             Self::Wrench => "cmd/wrench",
+            Self::Actuation => "cmd/actuation",
             Self::Events => "events",
         }
     }
@@ -102,7 +106,8 @@ impl Topic {
             Self::Effectors => 1,
             Self::Joints => 2,
             Self::Wrench => 3,
-            Self::Events => 4,
+            Self::Actuation => 4,
+            Self::Events => 5,
         }
     }
 }
@@ -165,7 +170,7 @@ pub fn utc_stamp(unix_s: u64) -> String {
 pub struct SessionFile {
     path: PathBuf,
     writer: mcap::Writer<NoSeek<BufWriter<File>>>,
-    channels: [u16; 5],
+    channels: [u16; 6],
     scene: u16,
     tf: u16,
     model: Arc<Model>,
@@ -199,7 +204,7 @@ impl SessionFile {
             .profile("");
         let mut writer = options.create(NoSeek::new(BufWriter::new(file))).map_err(mc)?;
         let no_meta = BTreeMap::new();
-        let mut channels = [0u16; 5];
+        let mut channels = [0u16; 6];
         for t in Topic::ALL {
             let schema = writer.add_schema(t.schema(), "protobuf", usm_proto::FILE_DESCRIPTOR_SET).map_err(mc)?;
             channels[t.index()] = writer.add_channel(schema, &t.key(&info.sim_id), "protobuf", &no_meta).map_err(mc)?;
@@ -554,6 +559,7 @@ fn run(rx: &Receiver<Job>) {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 
@@ -562,6 +568,47 @@ mod tests {
         assert_eq!(utc_stamp(0), "19700101T000000Z");
         assert_eq!(utc_stamp(951_782_400), "20000229T000000Z");
         assert_eq!(utc_stamp(1_797_033_600 + 3_723), "20261212T010203Z");
+    }
+
+    #[test]
+    fn a_full_queue_drops_counts_and_writes_the_loss_into_the_file() {
+        let scenario = usm_core::Scenario::from_json(include_str!("../../scenarios/paper-case-1.json")).unwrap();
+        let model = Arc::new(Model::from_scenario(&scenario));
+        let dir = std::env::temp_dir().join(format!("usm-loss-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("loss.mcap");
+        let info = SessionInfo {
+            sim_id: "t-1".into(),
+            server_id: "t".into(),
+            scenario_json: scenario.to_json(),
+            step_hz: 100,
+        };
+        let file = SessionFile::create(&path, &info, model).unwrap();
+        // A queue of 2 with nobody draining it yet: the open job and one message fit.
+        let (tx, rx) = sync_channel(2);
+        tx.send(Job::Open { id: 1, file: Box::new(file) }).unwrap();
+        let mut rec = Recording { id: 1, path: path.clone(), tx, lost: 0, blocking: false };
+        let ev = |k: u64| v1::Event { step: k, message: format!("event {k}"), ..Default::default() }.encode_to_vec();
+        rec.record(Topic::Events, 0, 1, ev(0));
+        rec.record(Topic::Events, 10, 2, ev(1));
+        rec.record(Topic::Events, 20, 3, ev(2));
+        assert_eq!(rec.lost, 2);
+        let thread = std::thread::spawn(move || run(&rx));
+        rec.record(Topic::Events, 30, 4, ev(3));
+        rec.close(Duration::from_secs(10)).unwrap();
+        thread.join().unwrap();
+        let rec = crate::session_file::RecordedSession::read(&path).unwrap();
+        let texts: Vec<String> = rec
+            .messages
+            .iter()
+            .filter(|m| m.topic.ends_with("/events"))
+            .map(|m| v1::Event::decode(m.data.as_slice()).unwrap().message)
+            .collect();
+        assert_eq!(texts.len(), 3, "{texts:?}");
+        assert_eq!(texts[0], "event 0");
+        assert!(texts[1].starts_with("2 message(s) lost before this point"), "{texts:?}");
+        assert_eq!(texts[2], "event 3");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -173,10 +173,11 @@ pub fn resimulate(rec: &RecordedSession) -> Result<ResimReport, ResimError> {
                 }
                 report.states_compared += 1;
             }
-            Topic::Effectors | Topic::Joints | Topic::Wrench => {
+            Topic::Effectors | Topic::Joints | Topic::Wrench | Topic::Actuation => {
                 let kind = match topic {
                     Topic::Effectors => CommandKind::Effectors,
                     Topic::Joints => CommandKind::Joints,
+                    Topic::Actuation => CommandKind::Actuation,
                     _ => CommandKind::Wrench,
                 };
                 advance(&mut h, step_of(m.log_time_ns), &mut report);

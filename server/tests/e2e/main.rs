@@ -1,6 +1,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 //! End-to-end: real `usmd serve` processes on loopback, driven over HTTP and Zenoh.
 
+mod clients;
 mod harness;
 mod recording;
 

@@ -1,0 +1,157 @@
+//! `usm`: the usm-sim command-line client.
+
+use std::time::Duration;
+
+use clap::{Parser, Subcommand};
+use usm_client::{remote, Client};
+
+#[derive(Parser, Debug)]
+#[command(name = "usm", version, about = "usm-sim client: list, watch, create, steer and control simulations")]
+struct Cli {
+    /// Zenoh endpoint of a usmd server (client mode; no router needed).
+    #[arg(long, global = true, env = "USM_CONNECT", default_value = "tcp/127.0.0.1:7447")]
+    connect: Vec<String>,
+    /// REST address of a usmd server (for create and delete).
+    #[arg(long, global = true, env = "USM_HTTP", default_value = "http://127.0.0.1:8080")]
+    http: String,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Simulations and servers alive on the bus.
+    List,
+    /// Live state of a simulation in the terminal.
+    Watch {
+        sim: String,
+        /// Stop after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+    },
+    /// Create a simulation from a scenario file (REST).
+    Create {
+        scenario: std::path::PathBuf,
+    },
+    /// Delete a simulation (REST).
+    Delete {
+        sim: String,
+    },
+    Pause {
+        sim: String,
+    },
+    Resume {
+        sim: String,
+    },
+    Reset {
+        sim: String,
+    },
+    Step {
+        sim: String,
+        #[arg(default_value_t = 1)]
+        steps: u32,
+    },
+    /// Run the paper's control stack here against a direct- or wrench-mode simulation.
+    Control {
+        sim: String,
+        /// Control cycles to run.
+        #[arg(long, default_value_t = 6000)]
+        steps: u64,
+    },
+}
+
+fn main() -> std::process::ExitCode {
+    let rt = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return std::process::ExitCode::from(2);
+        }
+    };
+    match rt.block_on(run(Cli::parse())) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+async fn run(cli: Cli) -> anyhow::Result<()> {
+    let endpoints: Vec<&str> = cli.connect.iter().map(String::as_str).collect();
+    let client = Client::connect(&endpoints).await?.with_http(&cli.http);
+    match cli.command {
+        Command::List => {
+            for s in client.list_servers().await? {
+                println!("server {s}");
+            }
+            for id in client.list_sims().await? {
+                match client.info(&id).await {
+                    Ok(i) => println!(
+                        "{id:<24} {:<16} {:<8} {:<8} t = {:>9.2} s  steps {:>8}  rtf {:.3}",
+                        i.name, i.mode, i.clock, i.time_s, i.step, i.measured_real_time_factor
+                    ),
+                    Err(e) => println!("{id:<24} ({e})"),
+                }
+            }
+        }
+        Command::Watch { sim, seconds } => {
+            let mut states = client.subscribe_state(&sim).await?;
+            let end = seconds.map(|s| tokio::time::Instant::now() + Duration::from_secs_f64(s));
+            loop {
+                let left =
+                    end.map_or(Duration::from_secs(3600), |e| e.saturating_duration_since(tokio::time::Instant::now()));
+                if left.is_zero() {
+                    break;
+                }
+                let Some(s) = states.recv_timeout(left.min(Duration::from_secs(5))).await else {
+                    if end.is_none_or(|e| tokio::time::Instant::now() < e) {
+                        eprintln!("(no state from {sim} for 5 s)");
+                        continue;
+                    }
+                    break;
+                };
+                let p = s.p_cm.unwrap_or_default();
+                println!(
+                    "step {:>7}  t {:>8.2} s  p_CM ({:+.3}, {:+.3}) m  heading {:+.3} rad  e {:+.4} m  f {:?}",
+                    s.step,
+                    s.time_s,
+                    p.x,
+                    p.y,
+                    s.psi.last().copied().unwrap_or_default(),
+                    s.cross_track,
+                    s.effector_forces.iter().map(|f| (f * 1000.0).round() / 1000.0).collect::<Vec<_>>()
+                );
+            }
+        }
+        Command::Create { scenario } => {
+            let text =
+                std::fs::read_to_string(&scenario).map_err(|e| anyhow::anyhow!("{}: {e}", scenario.display()))?;
+            let c = client.create(&text).await?;
+            println!("{}", c.id);
+        }
+        Command::Delete { sim } => client.delete(&sim).await?,
+        Command::Pause { sim } => print_info(&client.pause(&sim).await?),
+        Command::Resume { sim } => print_info(&client.resume(&sim).await?),
+        Command::Reset { sim } => print_info(&client.reset(&sim).await?),
+        Command::Step { sim, steps } => print_info(&client.step(&sim, steps).await?),
+        Command::Control { sim, steps } => {
+            let r = remote::run(&client, &sim, steps, false).await?;
+            println!(
+                "{} control cycles, {} steps; command to next state p50 {:.0} us, p99 {:.0} us; state age when its command left p50 {:.0} us, p99 {:.0} us",
+                r.round_trips_s.len(),
+                r.steps,
+                r.percentile_s(0.5) * 1e6,
+                r.percentile_s(0.99) * 1e6,
+                remote::quantile(&r.state_age_s, 0.5) * 1e6,
+                remote::quantile(&r.state_age_s, 0.99) * 1e6
+            );
+        }
+    }
+    client.close().await;
+    Ok(())
+}
+
+fn print_info(i: &usm_client::SimInfo) {
+    println!("{} step {} t {:.2} s status {}", i.sim_id, i.step, i.time_s, i.status);
+}

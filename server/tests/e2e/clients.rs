@@ -1,0 +1,149 @@
+//! The Rust client (`usm-client`) against real `usmd` processes (issue 5): discovery,
+//! state, control, REST, and the remote control stack's exactness.
+
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+use usm_client::{remote, Client, ClientError};
+use usm_proto::v1;
+
+use crate::harness::*;
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap()
+}
+
+fn bits(s: &v1::State) -> Vec<u64> {
+    let p = s.p_cm.unwrap_or_default();
+    let v = s.p_cm_dot.unwrap_or_default();
+    s.psi.iter().chain(&s.psi_dot).chain(&[p.x, p.y, v.x, v.y]).map(|x| x.to_bits()).collect()
+}
+
+#[test]
+fn remote_control_in_lockstep_equals_server_mode_bit_for_bit() {
+    let server = Server::start("remote", &[]);
+    rt().block_on(async {
+        let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
+        let direct = client
+            .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
+            .await
+            .unwrap()
+            .id;
+        let reference =
+            client.create(&scenario_with("paper-case-1.json", json!({"clock": "lockstep"}))).await.unwrap().id;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        assert!(client.list_sims().await.unwrap().contains(&direct));
+        assert!(client.list_servers().await.unwrap().contains(&"remote".to_owned()));
+
+        let steps = 300;
+        let report = remote::run(&client, &direct, steps, true).await.unwrap();
+        assert_eq!(report.steps, steps);
+
+        let mut states = client.subscribe_state(&reference).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        client.step(&reference, steps as u32).await.unwrap();
+        let mut server_side = Vec::new();
+        while server_side.len() < steps as usize {
+            let s = states.recv_timeout(Duration::from_secs(10)).await.expect("server-mode states");
+            if s.step >= 1 {
+                server_side.push(s);
+            }
+        }
+        for (a, b) in report.states.iter().zip(&server_side) {
+            assert_eq!(a.step, b.step);
+            assert_eq!(bits(a), bits(b), "step {}", a.step);
+        }
+        // A direct-mode state shows the forces applied over the step that led to it; a
+        // server-mode state the forces held from it on: the same numbers one step apart.
+        for (a, b) in report.states.iter().skip(1).zip(&server_side) {
+            assert_eq!(a.effector_forces, b.effector_forces, "step {}", a.step);
+        }
+        // The robot really turned onto the path under remote control.
+        let (first, last) = (&report.states[0], report.states.last().unwrap());
+        assert!(
+            last.cross_track.abs() < first.cross_track.abs() - 0.01,
+            "{} -> {}",
+            first.cross_track,
+            last.cross_track
+        );
+        eprintln!(
+            "lockstep remote control: command round trip p50 {:.0} us, p99 {:.0} us",
+            report.percentile_s(0.5) * 1e6,
+            report.percentile_s(0.99) * 1e6
+        );
+        client.delete(&direct).await.unwrap();
+        assert!(matches!(client.info(&direct).await, Err(ClientError::Rejected { .. } | ClientError::NoSuchSim(_))));
+    });
+}
+
+#[test]
+fn free_running_remote_control_keeps_up_and_stays_within_1_cm() {
+    let server = Server::start("rtremote", &[]);
+    rt().block_on(async {
+        let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
+        // Control at 100 Hz needs a state every step.
+        let mut scenario: serde_json::Value =
+            serde_json::from_str(&scenario_with("paper-case-1.json", json!({"mode": "direct"}))).unwrap();
+        scenario["rates"]["publish_hz"] = json!(100.0);
+        let id = client.create(&scenario.to_string()).await.unwrap().id;
+        let t0 = Instant::now();
+        let cycles = 300;
+        let report = remote::run(&client, &id, cycles, true).await.unwrap();
+        let wall = t0.elapsed().as_secs_f64();
+        let last = report.states.last().unwrap().clone();
+        // Kept up: one cycle per step at 100 Hz.
+        assert!(report.steps <= cycles + 20, "{} steps for {cycles} cycles", report.steps);
+        assert!(wall < cycles as f64 / 100.0 * 1.5 + 1.0, "{wall} s");
+        // Against the same scenario run server-side to the same step.
+        let s = usm_core::Scenario::from_json(&scenario_text("paper-case-1.json")).unwrap();
+        let mut sim = usm_core::Simulation::new(&s).unwrap();
+        while sim.state().step < last.step {
+            sim.step().unwrap();
+        }
+        let p = last.p_cm.unwrap();
+        let d = (p.x - sim.state().p_cm[0]).hypot(p.y - sim.state().p_cm[1]);
+        eprintln!(
+            "free-running remote control: {} cycles in {wall:.2} s, |dp_CM| {d:.2e} m at step {}, state age at command p50 {:.0} us p99 {:.0} us",
+            report.round_trips_s.len(),
+            last.step,
+            remote::quantile(&report.state_age_s, 0.5) * 1e6,
+            remote::quantile(&report.state_age_s, 0.99) * 1e6
+        );
+        assert!(d < 0.01, "{d} m from the server-side trajectory");
+    });
+}
+
+#[test]
+fn client_misuse_gets_clear_errors_not_hangs() {
+    rt().block_on(async {
+        let port = free_port();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let t0 = Instant::now();
+        let err = Client::connect(&[&endpoint]).await.unwrap_err();
+        assert!(t0.elapsed() < Duration::from_secs(15));
+        assert!(err.to_string().contains(&endpoint), "{err}");
+    });
+    let server = Server::start("misuse", &[]);
+    rt().block_on(async {
+        let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
+        let err = client.info("misuse-999").await.unwrap_err();
+        assert!(err.to_string().contains("misuse-999"), "{err}");
+        let err = client.create("{\"links\": 3}").await.unwrap_err();
+        assert!(err.to_string().contains("400") || err.to_string().contains("422"), "{err}");
+        let id = client.create(&scenario_text("paper-case-1.json")).await.unwrap().id;
+        let err = remote::run(&client, &id, 5, false).await.unwrap_err();
+        assert!(err.to_string().contains("server mode"), "{err}");
+        let direct = client
+            .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
+            .await
+            .unwrap()
+            .id;
+        let mut events = client.subscribe_events(&direct).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        client.send_effectors(&direct, &[1.0, 2.0]).await.unwrap();
+        let ev = events.recv_timeout(Duration::from_secs(10)).await.expect("a rejection event");
+        assert!(ev.message.contains("forces") && ev.message.contains("3"), "{}", ev.message);
+        let err = client.step(&id, 1).await.unwrap_err();
+        assert!(err.to_string().contains("running on its clock"), "{err}");
+    });
+}
