@@ -10,5 +10,5 @@ venv=target/test-venv
 if [ ! -x "$venv/bin/python" ]; then
     python3 -m venv "$venv"
 fi
-"$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
+"$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt ./python-client
 USMD_BIN="$PWD/target/debug/usmd" "$venv/bin/python" -m pytest -q tests/python

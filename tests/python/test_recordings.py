@@ -30,7 +30,7 @@ def free_port() -> int:
 class Server:
     def __init__(self, record_dir: pathlib.Path):
         self.http = f"http://127.0.0.1:{free_port()}"
-        zenoh = f"tcp/127.0.0.1:{free_port()}"
+        self.zenoh = zenoh = f"tcp/127.0.0.1:{free_port()}"
         self.proc = subprocess.Popen(
             [USMD, "serve", "--http", self.http.removeprefix("http://"), "--zenoh-listen", zenoh,
              "--record-dir", str(record_dir)],
@@ -52,7 +52,9 @@ class Server:
 
     def stop(self, sig) -> int:
         self.proc.send_signal(sig)
-        return self.proc.wait(timeout=20)
+        code = self.proc.wait(timeout=20)
+        self.proc.stdout.close()
+        return code
 
 
 def recording_scenario() -> dict:

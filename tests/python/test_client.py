@@ -1,0 +1,129 @@
+"""The Python client (python-client/, package usm_client) against a real `usmd serve` (issue 5).
+
+Run by tests/run_all.sh. Loopback only, ports chosen here, every wait bounded.
+"""
+
+import csv
+import json
+import pathlib
+import subprocess
+import tempfile
+import time
+
+import numpy as np
+import pytest
+
+import usm_client
+from usm_client import Client, ClientError, pb
+from test_recordings import ROOT, USMD, Server, free_port
+
+
+def scenario(**extra) -> dict:
+    s = json.loads((ROOT / "scenarios" / "paper-case-1.json").read_text())
+    s.update(extra)
+    return s
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("rec"))
+    yield s
+    s.stop(15)
+
+
+@pytest.fixture
+def client(server):
+    c = Client(connect=[server.zenoh], http=server.http, timeout=5.0)
+    yield c
+    c.close()
+
+
+def test_discovery_state_commands_and_control(client):
+    sim = client.create(scenario(mode="direct", clock="lockstep"))
+    time.sleep(0.3)
+    assert sim in client.list_sims()
+    assert any(sim.startswith(s) for s in client.list_servers())
+    info = client.info(sim)
+    assert info.mode == "direct" and info.clock == "lockstep" and info.links == 16
+    assert info.state.step == 0 and len(info.state.psi) == 16
+    got = []
+    sub = client.subscribe_state(sim, got.append)
+    time.sleep(0.2)
+    client.send_actuation(sim, [2.0, 0.0, 0.0], [0.0] * 15)
+    deadline = time.monotonic() + 10
+    while not got and time.monotonic() < deadline:
+        time.sleep(0.01)
+    sub.close()
+    assert got and got[0].step == 1 and list(got[0].effector_forces) == [2.0, 0.0, 0.0]
+    it = client.states(sim, timeout=10)
+    client.send_effectors(sim, [1.0, 0.5, -0.5])
+    s = next(it)
+    assert s.step == 2 and list(s.effector_forces) == [1.0, 0.5, -0.5]
+    it.close()
+
+    live = client.create(scenario())
+    info = client.pause(live)
+    stepped = client.step(live, 5)
+    assert stepped.step == info.step + 5
+    assert client.resume(live).status == pb.SIM_STATUS_RUNNING
+    client.delete(live)
+    client.delete(sim)
+
+
+def test_bad_use_gets_clear_errors(client):
+    port = free_port()
+    t0 = time.monotonic()
+    with pytest.raises(ClientError, match=f"tcp/127.0.0.1:{port}"):
+        Client(connect=[f"tcp/127.0.0.1:{port}"])
+    assert time.monotonic() - t0 < 15
+    with pytest.raises(ClientError, match="nope-1"):
+        client.info("nope-1")
+    with pytest.raises(ClientError, match="422|400"):
+        client.create({"links": 3})
+    sim = client.create(scenario(mode="direct", clock="lockstep"))
+    events = client.events(sim, timeout=10)
+    time.sleep(0.2)
+    client.send_effectors(sim, [1.0, 2.0])
+    ev = next(events)
+    events.close()
+    assert ev.kind == pb.EVENT_KIND_COMMAND_REJECTED and "3" in ev.message, ev.message
+    with pytest.raises(ClientError, match="running on its clock"):
+        client.step(client.create(scenario()), 1)
+    with pytest.raises(ValueError):
+        client.send_joints(sim, [0.0] * 15, kind="angles")
+
+
+def test_rust_and_python_decode_a_recording_to_the_same_numbers(tmp_path):
+    """`usmd run` writes the CSV (Rust, 17 significant digits) and the MCAP of one run;
+    read_recording must give exactly the CSV's numbers at every recorded step."""
+    rec, out = tmp_path / "run.mcap", tmp_path / "run.csv"
+    subprocess.run([USMD, "run", str(ROOT / "scenarios" / "paper-case-1.json"), "--duration", "5", "--quiet",
+                    "--csv", str(out), "--record", str(rec)], check=True, capture_output=True, timeout=120)
+    r = usm_client.read_recording(str(rec))
+    assert r.sim_id == "run-1" and r.scenario["name"] == "paper-case-1" and not r.truncated
+    rows = list(csv.reader(out.open()))
+    header, rows = rows[0], np.array(rows[1:], dtype=float)
+    assert r.psi.shape[1] == 16 and len(r.step) > 200
+    col = {name: i for i, name in enumerate(header)}
+    for k, step in enumerate(r.step):
+        row = rows[step]
+        assert row[col["t"]] == r.t[k]
+        assert (row[col["px"]], row[col["py"]]) == tuple(r.p_cm[k])
+        assert np.array_equal(row[col["psi_1"]:col["psi_16"] + 1], r.psi[k])
+        assert np.array_equal(row[col["dpsi_1"]:col["dpsi_16"] + 1], r.psi_dot[k])
+        assert row[col["cross_track"]] == r.cross_track[k]
+
+
+def test_the_checked_in_protobuf_module_is_current():
+    """Fails when proto/ changed without `python python-client/generate_protos.py`."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("gen", ROOT / "python-client" / "generate_protos.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    with tempfile.TemporaryDirectory() as d:
+        fresh = pathlib.Path(d) / "usm_pb2.py"
+        gen.generate(fresh)
+        checked_in = ROOT / "python-client" / "usm_client" / "usm_pb2.py"
+        assert fresh.read_text() == checked_in.read_text(), (
+            "python-client/usm_client/usm_pb2.py is stale: run `python python-client/generate_protos.py`")
