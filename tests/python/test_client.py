@@ -4,6 +4,7 @@ Run by tests/run_all.sh. Loopback only, ports chosen here, every wait bounded.
 """
 
 import csv
+import sys
 import json
 import pathlib
 import subprocess
@@ -127,3 +128,15 @@ def test_the_checked_in_protobuf_module_is_current():
         checked_in = ROOT / "python-client" / "usm_client" / "usm_pb2.py"
         assert fresh.read_text() == checked_in.read_text(), (
             "python-client/usm_client/usm_pb2.py is stale: run `python python-client/generate_protos.py`")
+
+
+def test_plot_draws_the_papers_figures(tmp_path):
+    pytest.importorskip("matplotlib")
+    rec = tmp_path / "run.mcap"
+    subprocess.run([USMD, "run", str(ROOT / "scenarios" / "paper-case-1.json"), "--duration", "20", "--quiet",
+                    "--record", str(rec)], check=True, capture_output=True, timeout=120)
+    out = tmp_path / "figs"
+    subprocess.run([sys.executable, "-m", "usm_client.plot", str(rec), "--out", str(out)], check=True, timeout=120)
+    for name in ["heading.png", "cross_track.png", "path.png", "forces.png"]:
+        data = (out / name).read_bytes()
+        assert data.startswith(b"\x89PNG") and len(data) > 5000, name
