@@ -5,6 +5,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 cargo test --workspace --locked
+# The Python tests run the `usm` CLI too (cargo test builds usmd, not usm).
+cargo build --locked -p usm-client --bin usm
 
 venv=target/test-venv
 if [ ! -x "$venv/bin/python" ]; then

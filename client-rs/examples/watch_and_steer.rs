@@ -17,7 +17,10 @@ async fn main() -> anyhow::Result<()> {
     for _ in 0..5 {
         if let Some(s) = states.recv_timeout(Duration::from_secs(5)).await {
             let p = s.p_cm.unwrap_or_default();
-            println!("step {:>5}  t {:.2} s  p_CM ({:+.3}, {:+.3}) m  e {:+.4} m", s.step, s.time_s, p.x, p.y, s.cross_track);
+            println!(
+                "step {:>5}  t {:.2} s  p_CM ({:+.3}, {:+.3}) m  e {:+.4} m",
+                s.step, s.time_s, p.x, p.y, s.cross_track
+            );
         }
     }
     let info = client.pause(&id).await?;

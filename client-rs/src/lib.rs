@@ -18,6 +18,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod recording;
 pub mod remote;
 
 use std::time::Duration;
@@ -96,6 +97,13 @@ impl<M> Messages<M> {
     /// The next message within `timeout`.
     pub async fn recv_timeout(&mut self, timeout: Duration) -> Option<M> {
         tokio::time::timeout(timeout, self.rx.recv()).await.ok().flatten()
+    }
+}
+
+impl<M> futures_core::Stream for Messages<M> {
+    type Item = M;
+    fn poll_next(mut self: std::pin::Pin<&mut Self>, cx: &mut std::task::Context<'_>) -> std::task::Poll<Option<M>> {
+        self.rx.poll_recv(cx)
     }
 }
 

@@ -1,5 +1,6 @@
 //! `usm`: the usm-sim command-line client.
 
+use std::io::Write as _;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
@@ -51,6 +52,10 @@ enum Command {
         #[arg(default_value_t = 1)]
         steps: u32,
     },
+    /// Print the states of a recording (MCAP) as JSON lines (exact numbers).
+    Dump {
+        recording: std::path::PathBuf,
+    },
     /// Run the paper's control stack here against a direct- or wrench-mode simulation.
     Control {
         sim: String,
@@ -78,6 +83,28 @@ fn main() -> std::process::ExitCode {
 }
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Command::Dump { recording } = &cli.command {
+        let (states, cut) = usm_client::recording::read_states(recording)?;
+        let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+        for s in &states {
+            let p = s.p_cm.unwrap_or_default();
+            let v = s.p_cm_dot.unwrap_or_default();
+            let line = serde_json::json!({
+                "step": s.step, "time_s": s.time_s, "p_cm": [p.x, p.y], "p_cm_dot": [v.x, v.y],
+                "psi": s.psi, "psi_dot": s.psi_dot, "effector_forces": s.effector_forces,
+                "cross_track": s.cross_track, "heading_ref": s.heading_ref,
+            });
+            // A closed pipe (`| head`) ends the output quietly.
+            if writeln!(out, "{line}").is_err() {
+                return Ok(());
+            }
+        }
+        let _ = out.flush();
+        if cut {
+            eprintln!("note: {} is cut short; its states up to the damage were printed", recording.display());
+        }
+        return Ok(());
+    }
     let endpoints: Vec<&str> = cli.connect.iter().map(String::as_str).collect();
     let client = Client::connect(&endpoints).await?.with_http(&cli.http);
     match cli.command {
@@ -131,6 +158,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", c.id);
         }
         Command::Delete { sim } => client.delete(&sim).await?,
+        Command::Dump { .. } => {}
         Command::Pause { sim } => print_info(&client.pause(&sim).await?),
         Command::Resume { sim } => print_info(&client.resume(&sim).await?),
         Command::Reset { sim } => print_info(&client.reset(&sim).await?),

@@ -140,3 +140,20 @@ def test_plot_draws_the_papers_figures(tmp_path):
     for name in ["heading.png", "cross_track.png", "path.png", "forces.png"]:
         data = (out / name).read_bytes()
         assert data.startswith(b"\x89PNG") and len(data) > 5000, name
+
+
+def test_the_rust_client_and_the_python_client_decode_a_recording_alike(tmp_path):
+    rec = tmp_path / "run.mcap"
+    subprocess.run([USMD, "run", str(ROOT / "scenarios" / "paper-case-3.json"), "--duration", "3", "--quiet",
+                    "--record", str(rec)], check=True, capture_output=True, timeout=120)
+    usm = pathlib.Path(USMD).with_name("usm")
+    out = subprocess.run([str(usm), "dump", str(rec)], check=True, capture_output=True, text=True, timeout=60).stdout
+    rust = [json.loads(line) for line in out.splitlines()]
+    py = usm_client.read_recording(str(rec))
+    assert len(rust) == len(py.step) > 100
+    for k, s in enumerate(rust):
+        assert s["step"] == py.step[k] and s["time_s"] == py.t[k]
+        assert s["p_cm"] == list(py.p_cm[k]) and s["p_cm_dot"] == list(py.p_cm_dot[k])
+        assert s["psi"] == list(py.psi[k]) and s["psi_dot"] == list(py.psi_dot[k])
+        assert s["effector_forces"] == list(py.effector_forces[k])
+        assert s["cross_track"] == py.cross_track[k] and s["heading_ref"] == py.heading_ref[k]
