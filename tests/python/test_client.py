@@ -88,6 +88,13 @@ def test_bad_use_gets_clear_errors(client):
     ev = next(events)
     events.close()
     assert ev.kind == pb.EVENT_KIND_COMMAND_REJECTED and "3" in ev.message, ev.message
+    # The rejection surfaces as an exception on the client's next call for that simulation.
+    deadline = time.monotonic() + 10
+    with pytest.raises(ClientError, match="forces"):
+        while time.monotonic() < deadline:
+            client.check(sim)
+            time.sleep(0.02)
+    client.check(sim)  # raised once
     with pytest.raises(ClientError, match="running on its clock"):
         client.step(client.create(scenario()), 1)
     with pytest.raises(ValueError):

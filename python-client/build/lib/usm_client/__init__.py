@@ -108,6 +108,12 @@ class Client:
             self.session = zenoh.open(conf)
         except Exception as e:  # zenoh raises its own ZError
             raise ClientError(f"cannot reach a usm-sim server at {', '.join(self.endpoints)}: {e}") from e
+        # Commands are fire-and-forget on the bus; the server answers a bad one with a
+        # rejection event. Those of simulations this client commanded are kept here and
+        # raised by the next call for that simulation (or by check()).
+        self._lock = threading.Lock()
+        self._rejections: dict[str, list[str]] = {}
+        self._watched: dict[str, Subscription] = {}
 
     def close(self) -> None:
         """Close the Zenoh session."""
@@ -216,7 +222,31 @@ class Client:
 
     # Commands ------------------------------------------------------------------------------
 
+    def _watch(self, sim: str) -> None:
+        with self._lock:
+            if sim in self._watched:
+                return
+
+        def on_event(ev: pb.Event) -> None:
+            if ev.kind == pb.EVENT_KIND_COMMAND_REJECTED:
+                with self._lock:
+                    self._rejections.setdefault(sim, []).append(ev.message)
+
+        sub = self.subscribe_events(sim, on_event)
+        with self._lock:
+            self._watched[sim] = sub
+
+    def check(self, sim: str) -> None:
+        """Raise ClientError with the server's reason if a command this client sent to ``sim``
+        was rejected (wrong number of values, NaN, wrong mode, unknown simulation, ...)."""
+        with self._lock:
+            pending = self._rejections.pop(sim, [])
+        if pending:
+            raise ClientError(f"simulation {sim}: " + "; ".join(pending))
+
     def _put(self, sim: str, suffix: str, msg) -> None:
+        self._watch(sim)
+        self.check(sim)
         self.session.put(_key(sim, suffix), msg.SerializeToString())
 
     def send_effectors(self, sim: str, forces_n: Sequence[float]) -> None:
