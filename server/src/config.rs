@@ -160,26 +160,35 @@ impl ServeConfig {
     /// The Zenoh configuration: the user's file as given, else peer mode with our endpoints
     /// and multicast scouting off. Explicit endpoints override the file's.
     pub fn zenoh(&self) -> anyhow::Result<zenoh::Config> {
-        let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh config: {e}");
-        let mut c = match &self.zenoh_config {
-            Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
-            None => {
-                let mut c = zenoh::Config::default();
-                c.insert_json5("mode", "\"peer\"").map_err(zerr)?;
-                c.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
-                c.insert_json5("listen/endpoints", "[]").map_err(zerr)?;
-                c
-            }
-        };
-        if let Some(l) = &self.zenoh_listen {
-            c.insert_json5("listen/endpoints", &serde_json::to_string(&[l]).unwrap_or_default()).map_err(zerr)?;
-        }
-        if !self.zenoh_connect.is_empty() {
-            c.insert_json5("connect/endpoints", &serde_json::to_string(&self.zenoh_connect).unwrap_or_default())
-                .map_err(zerr)?;
-        }
-        Ok(c)
+        zenoh_config(self.zenoh_config.as_deref(), self.zenoh_listen.as_deref(), &self.zenoh_connect)
     }
+}
+
+/// A user's Zenoh config file as it is, else peer mode with no listener and multicast
+/// scouting off; then the explicit listen and connect endpoints, which override the file's.
+pub fn zenoh_config(
+    file: Option<&std::path::Path>,
+    listen: Option<&str>,
+    connect: &[String],
+) -> anyhow::Result<zenoh::Config> {
+    let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh config: {e}");
+    let mut c = match file {
+        Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+        None => {
+            let mut c = zenoh::Config::default();
+            c.insert_json5("mode", "\"peer\"").map_err(zerr)?;
+            c.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
+            c.insert_json5("listen/endpoints", "[]").map_err(zerr)?;
+            c
+        }
+    };
+    if let Some(l) = listen {
+        c.insert_json5("listen/endpoints", &serde_json::to_string(&[l]).unwrap_or_default()).map_err(zerr)?;
+    }
+    if !connect.is_empty() {
+        c.insert_json5("connect/endpoints", &serde_json::to_string(connect).unwrap_or_default()).map_err(zerr)?;
+    }
+    Ok(c)
 }
 
 fn random_id() -> String {

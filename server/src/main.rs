@@ -90,10 +90,6 @@ fn init_logs() {
         .init();
 }
 
-fn c_insert(c: &mut zenoh::Config, key: &str, json: &str) -> anyhow::Result<()> {
-    c.insert_json5(key, json).map_err(|e| anyhow::anyhow!("zenoh config {key}: {e}"))
-}
-
 fn main() -> std::process::ExitCode {
     match real_main() {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -140,23 +136,8 @@ fn real_main() -> anyhow::Result<()> {
             if let Some(d) = &rec.truncated {
                 eprintln!("note: {} is cut short ({d}); replaying what is readable", file.display());
             }
-            let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh config: {e}");
-            let mut zc = match &zenoh_config {
-                Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
-                None => {
-                    let mut c = zenoh::Config::default();
-                    c.insert_json5("mode", "\"peer\"").map_err(zerr)?;
-                    c.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
-                    c.insert_json5("listen/endpoints", "[]").map_err(zerr)?;
-                    c
-                }
-            };
-            if zenoh_config.is_none() || !zenoh_connect.is_empty() {
-                c_insert(&mut zc, "connect/endpoints", &serde_json::to_string(&zenoh_connect)?)?;
-            }
-            if let Some(l) = &zenoh_listen {
-                c_insert(&mut zc, "listen/endpoints", &serde_json::to_string(&[l])?)?;
-            }
+            let zc =
+                usm_server::config::zenoh_config(zenoh_config.as_deref(), zenoh_listen.as_deref(), &zenoh_connect)?;
             let session = zenoh::Wait::wait(zenoh::open(zc)).map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
             let opts = usm_server::replay::ReplayOptions { rate, looped, start_s: start, end_s: end, topics };
             let replay = usm_server::replay::Replay::start(&session, &rec, opts)?;
