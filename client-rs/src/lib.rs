@@ -114,10 +114,23 @@ pub struct Created {
     pub body: serde_json::Value,
 }
 
+/// Rejection events of simulations this client commanded, raised by its next call for them.
+#[derive(Debug, Default)]
+struct Rejections {
+    pending: std::collections::HashMap<String, Vec<String>>,
+    watched: std::collections::HashMap<String, zenoh::pubsub::Subscriber<()>>,
+}
+
 /// A connection to one or more `usmd` servers.
+///
+/// Commands are fire-and-forget on the bus; the server answers a bad one (wrong number of
+/// values, NaN, wrong mode, unknown simulation) with a rejection event. The client watches
+/// the events of every simulation it commands and returns such a rejection, with the server's
+/// reason, from its next command to that simulation or from [`Client::check`].
 #[derive(Debug, Clone)]
 pub struct Client {
     session: zenoh::Session,
+    rejections: std::sync::Arc<std::sync::Mutex<Rejections>>,
     endpoints: Vec<String>,
     /// Base URL of a server's REST API, for create and delete.
     http: Option<String>,
@@ -144,6 +157,7 @@ impl Client {
         let session = zenoh::open(c).await.map_err(|e| unreachable(e.to_string()))?;
         Ok(Self {
             session,
+            rejections: std::sync::Arc::default(),
             endpoints: endpoints.iter().map(|s| (*s).to_owned()).collect(),
             http: None,
             timeout: Duration::from_secs(5),
@@ -210,7 +224,47 @@ impl Client {
         self.subscribe(keys::events(sim)).await
     }
 
+    async fn watch(&self, sim: &str) -> Result<(), ClientError> {
+        if self.rejections.lock().map(|r| r.watched.contains_key(sim)).unwrap_or(true) {
+            return Ok(());
+        }
+        let store = self.rejections.clone();
+        let id = sim.to_owned();
+        let sub = self
+            .session
+            .declare_subscriber(keys::events(sim))
+            .callback(move |s| {
+                let Ok(ev) = v1::Event::decode(&*s.payload().to_bytes()) else { return };
+                if ev.kind == v1::EventKind::CommandRejected as i32 {
+                    if let Ok(mut r) = store.lock() {
+                        r.pending.entry(id.clone()).or_default().push(ev.message);
+                    }
+                }
+            })
+            .await
+            .map_err(bus)?;
+        if let Ok(mut r) = self.rejections.lock() {
+            r.watched.insert(sim.to_owned(), sub);
+        }
+        Ok(())
+    }
+
+    /// The rejections of commands this client sent to `sim` since the last check, as an error
+    /// with the server's reasons.
+    pub fn check(&self, sim: &str) -> Result<(), ClientError> {
+        let pending = self.rejections.lock().ok().and_then(|mut r| r.pending.remove(sim)).unwrap_or_default();
+        if pending.is_empty() {
+            Ok(())
+        } else {
+            Err(ClientError::Rejected { sim: sim.to_owned(), message: pending.join("; ") })
+        }
+    }
+
     async fn put<M: Message>(&self, key: String, m: &M) -> Result<(), ClientError> {
+        if let Some((sim, _)) = key.strip_prefix("usm/v1/sims/").and_then(|r| r.split_once('/')) {
+            self.watch(sim).await?;
+            self.check(sim)?;
+        }
         self.session.put(key, m.encode_to_vec()).await.map_err(bus)
     }
 

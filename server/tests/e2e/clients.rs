@@ -77,6 +77,32 @@ fn remote_control_in_lockstep_equals_server_mode_bit_for_bit() {
 }
 
 #[test]
+fn remote_control_of_a_wrench_mode_simulation_equals_server_mode_too() {
+    // The client sends tau_CM; the server allocates it and runs the joint law.
+    let server = Server::start("wrench", &[]);
+    rt().block_on(async {
+        let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
+        let id = client
+            .create(&scenario_with("paper-case-3.json", json!({"mode": "wrench", "clock": "lockstep"})))
+            .await
+            .unwrap()
+            .id;
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let report = remote::run(&client, &id, 150, true).await.unwrap();
+        let s = usm_core::Scenario::from_json(&scenario_text("paper-case-3.json")).unwrap();
+        let mut sim = usm_core::Simulation::new(&s).unwrap();
+        for st in &report.states {
+            sim.step().unwrap();
+            let ours = sim.state();
+            assert_eq!(st.step, ours.step);
+            let theirs: Vec<u64> = st.psi.iter().map(|x| x.to_bits()).collect();
+            let mine: Vec<u64> = ours.psi.iter().map(|x| x.to_bits()).collect();
+            assert_eq!(theirs, mine, "step {}", st.step);
+        }
+    });
+}
+
+#[test]
 fn free_running_remote_control_keeps_up_and_stays_within_1_cm() {
     let server = Server::start("rtremote", &[]);
     rt().block_on(async {
@@ -143,6 +169,17 @@ fn client_misuse_gets_clear_errors_not_hangs() {
         client.send_effectors(&direct, &[1.0, 2.0]).await.unwrap();
         let ev = events.recv_timeout(Duration::from_secs(10)).await.expect("a rejection event");
         assert!(ev.message.contains("forces") && ev.message.contains("3"), "{}", ev.message);
+        // ... and it surfaces as an error of the client's next call for that simulation.
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let err = loop {
+            match client.check(&direct) {
+                Err(e) => break e,
+                Ok(()) if Instant::now() < deadline => tokio::time::sleep(Duration::from_millis(20)).await,
+                Ok(()) => panic!("the rejection never surfaced"),
+            }
+        };
+        assert!(err.to_string().contains("forces"), "{err}");
+        client.check(&direct).unwrap();
         let err = client.step(&id, 1).await.unwrap_err();
         assert!(err.to_string().contains("running on its clock"), "{err}");
     });
