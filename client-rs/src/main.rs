@@ -1,5 +1,15 @@
 //! `usm`: the usm-sim command-line client.
 
+/// println! that ends the program quietly when stdout is gone (`... | head`).
+macro_rules! out {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        if writeln!(std::io::stdout(), $($t)*).is_err() {
+            std::process::exit(0);
+        }
+    }};
+}
+
 use std::io::Write as _;
 use std::time::Duration;
 
@@ -110,19 +120,26 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::List => {
             for s in client.list_servers().await? {
-                println!("server {s}");
+                out!("server {s}");
             }
             for id in client.list_sims().await? {
                 match client.info(&id).await {
-                    Ok(i) => println!(
+                    Ok(i) => out!(
                         "{id:<24} {:<16} {:<8} {:<8} t = {:>9.2} s  steps {:>8}  rtf {:.3}",
-                        i.name, i.mode, i.clock, i.time_s, i.step, i.measured_real_time_factor
+                        i.name,
+                        i.mode,
+                        i.clock,
+                        i.time_s,
+                        i.step,
+                        i.measured_real_time_factor
                     ),
-                    Err(e) => println!("{id:<24} ({e})"),
+                    Err(e) => out!("{id:<24} ({e})"),
                 }
             }
         }
         Command::Watch { sim, seconds } => {
+            // An unknown id is an error now, not a silent wait.
+            client.info(&sim).await?;
             let mut states = client.subscribe_state(&sim).await?;
             let end = seconds.map(|s| tokio::time::Instant::now() + Duration::from_secs_f64(s));
             loop {
@@ -139,7 +156,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                     break;
                 };
                 let p = s.p_cm.unwrap_or_default();
-                println!(
+                out!(
                     "step {:>7}  t {:>8.2} s  p_CM ({:+.3}, {:+.3}) m  heading {:+.3} rad  e {:+.4} m  f {:?}",
                     s.step,
                     s.time_s,
@@ -155,7 +172,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             let text =
                 std::fs::read_to_string(&scenario).map_err(|e| anyhow::anyhow!("{}: {e}", scenario.display()))?;
             let c = client.create(&text).await?;
-            println!("{}", c.id);
+            out!("{}", c.id);
         }
         Command::Delete { sim } => client.delete(&sim).await?,
         Command::Dump { .. } => {}
@@ -165,7 +182,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Step { sim, steps } => print_info(&client.step(&sim, steps).await?),
         Command::Control { sim, steps } => {
             let r = remote::run(&client, &sim, steps, false).await?;
-            println!(
+            out!(
                 "{} control cycles, {} steps; command to next state p50 {:.0} us, p99 {:.0} us; state age when its command left p50 {:.0} us, p99 {:.0} us",
                 r.round_trips_s.len(),
                 r.steps,
@@ -181,5 +198,5 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn print_info(i: &usm_client::SimInfo) {
-    println!("{} step {} t {:.2} s status {}", i.sim_id, i.step, i.time_s, i.status);
+    out!("{} step {} t {:.2} s status {}", i.sim_id, i.step, i.time_s, i.status);
 }

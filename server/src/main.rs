@@ -1,5 +1,15 @@
 //! `usmd`: the usm-sim service and batch runner.
 
+/// println! that ends the program quietly when stdout is gone (`... | head`).
+macro_rules! out {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        if writeln!(std::io::stdout(), $($t)*).is_err() {
+            std::process::exit(0);
+        }
+    }};
+}
+
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;
@@ -115,7 +125,7 @@ fn real_main() -> anyhow::Result<()> {
         Command::Run { from: Some(file), .. } => {
             let rec = usm_server::session_file::RecordedSession::read(&file)?;
             let report = usm_server::resim::resimulate(&rec)?;
-            println!("{report}");
+            out!("{report}");
             if !report.matches() {
                 std::process::exit(1);
             }
@@ -124,10 +134,10 @@ fn real_main() -> anyhow::Result<()> {
             let output = output.unwrap_or_else(|| file.with_extension("recovered.mcap"));
             anyhow::ensure!(output != file, "--output must differ from the input file");
             let r = usm_server::session_file::recover(&file, &output)?;
-            println!("recovered {} messages into {}", r.messages, output.display());
+            out!("recovered {} messages into {}", r.messages, output.display());
             match r.damage {
-                Some(d) => println!("the input ended with damage after them: {d}"),
-                None => println!("the input was complete"),
+                Some(d) => out!("the input ended with damage after them: {d}"),
+                None => out!("the input was complete"),
             }
         }
         Command::Replay { file, rate, looped, start, end, topics, zenoh_connect, zenoh_listen, zenoh_config } => {
@@ -141,7 +151,7 @@ fn real_main() -> anyhow::Result<()> {
             let session = zenoh::Wait::wait(zenoh::open(zc)).map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
             let opts = usm_server::replay::ReplayOptions { rate, looped, start_s: start, end_s: end, topics };
             let replay = usm_server::replay::Replay::start(&session, &rec, opts)?;
-            println!(
+            out!(
                 "replaying {} as {} (replay id {}): {} messages",
                 file.display(),
                 replay.sim_id,
@@ -188,12 +198,12 @@ fn real_main() -> anyhow::Result<()> {
             if let Some(mut w) = writer {
                 w.flush().context("writing the CSV")?;
             }
-            println!("{summary}");
+            out!("{summary}");
             if let Some(p) = csv {
-                println!("csv                 {}", p.display());
+                out!("csv                 {}", p.display());
             }
             if let Some(p) = record {
-                println!("recording           {}", p.display());
+                out!("recording           {}", p.display());
             }
         }
     }
