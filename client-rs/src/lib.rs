@@ -164,6 +164,24 @@ impl Client {
         })
     }
 
+    /// Connect with a full Zenoh configuration (TLS, access control, a router, ...), used as
+    /// it is.
+    pub async fn connect_with_config(config: zenoh::Config) -> Result<Self, ClientError> {
+        let endpoints: Vec<String> =
+            config.get_json("connect/endpoints").ok().and_then(|j| serde_json::from_str(&j).ok()).unwrap_or_default();
+        let session = zenoh::open(config).await.map_err(|e| ClientError::Unreachable {
+            endpoints: if endpoints.is_empty() { "(the configured endpoints)".into() } else { endpoints.join(", ") },
+            reason: e.to_string(),
+        })?;
+        Ok(Self {
+            session,
+            rejections: std::sync::Arc::default(),
+            endpoints,
+            http: None,
+            timeout: Duration::from_secs(5),
+        })
+    }
+
     /// Use this server's REST API (`http://127.0.0.1:8080`) for `create` and `delete`.
     pub fn with_http(mut self, base_url: &str) -> Self {
         self.http = Some(base_url.trim_end_matches('/').to_owned());

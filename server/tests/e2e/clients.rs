@@ -151,6 +151,14 @@ fn client_misuse_gets_clear_errors_not_hangs() {
     });
     let server = Server::start("misuse", &[]);
     rt().block_on(async {
+        // A full Zenoh configuration works too.
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", "\"client\"").unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        c.insert_json5("connect/endpoints", &serde_json::to_string(&[&server.zenoh]).unwrap()).unwrap();
+        let configured = Client::connect_with_config(c).await.unwrap();
+        assert_eq!(configured.list_servers().await.unwrap(), vec!["misuse".to_owned()]);
+        configured.close().await;
         let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
         let err = client.info("misuse-999").await.unwrap_err();
         assert!(err.to_string().contains("misuse-999"), "{err}");
