@@ -594,7 +594,11 @@ mod tests {
         rec.record(Topic::Events, 20, 3, ev(2));
         assert_eq!(rec.lost, 2);
         let thread = std::thread::spawn(move || run(&rx));
+        // Wait for queue space this time (the thread has only just started draining), so that
+        // this message gets through and carries the loss count.
+        rec.blocking = true;
         rec.record(Topic::Events, 30, 4, ev(3));
+        assert_eq!(rec.lost, 2);
         rec.close(Duration::from_secs(10)).unwrap();
         thread.join().unwrap();
         let rec = crate::session_file::RecordedSession::read(&path).unwrap();
