@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import time
 
 import numpy as np
 
@@ -112,6 +113,9 @@ def run(client: Client, sim: str, steps: int) -> list:
     state = info.state
     states = []
     with client.states(sim, timeout=10.0) as stream:
+        # A subscription takes a moment to reach the server; in lockstep the first state
+        # would otherwise be missed (and a resent command would be a second step).
+        time.sleep(0.3)
         for _ in range(steps):
             f, q, _ = stack.command(list(state.psi), (state.p_cm.x, state.p_cm.y), (state.p_cm_dot.x, state.p_cm_dot.y))
             client.send_actuation(sim, f, q)

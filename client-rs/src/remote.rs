@@ -122,6 +122,9 @@ pub async fn run(client: &Client, sim: &str, steps: u64, keep_states: bool) -> R
     let mut stack = RemoteStack::from_info(&info)?;
     let mut states = client.subscribe_state(sim).await?;
     let mut events = client.subscribe_events(sim).await?;
+    // Subscriptions take a moment to reach the server; in lockstep the first state would
+    // otherwise be missed (and resending the command would take a second step).
+    tokio::time::sleep(Duration::from_millis(300)).await;
     let mut report = RemoteReport::default();
     let timeout = Duration::from_secs(10);
     let mut state = match (stack.clock, info.state.clone()) {

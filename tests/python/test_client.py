@@ -57,6 +57,7 @@ def test_discovery_state_commands_and_control(client):
     sub.close()
     assert got and got[0].step == 1 and list(got[0].effector_forces) == [2.0, 0.0, 0.0]
     it = client.states(sim, timeout=10)
+    time.sleep(0.3)  # a subscription takes a moment to reach the server
     client.send_effectors(sim, [1.0, 0.5, -0.5])
     s = next(it)
     assert s.step == 2 and list(s.effector_forces) == [1.0, 0.5, -0.5]

@@ -22,6 +22,7 @@ def test_numpy_stack_in_lockstep_matches_the_server_side_run(tmp_path):
             steps = 400
             ours = los.run(c, direct, steps)
             with c.states(reference, timeout=10) as stream:
+                time.sleep(0.3)  # a subscription takes a moment to reach the server
                 c.step(reference, steps)
                 theirs = {}
                 while len(theirs) < steps:

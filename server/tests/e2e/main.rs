@@ -81,6 +81,8 @@ fn lifecycle_over_rest_and_zenoh() {
     assert!(info.scenario_json.contains("paper-case-1"));
     // Reset: back to step 0, published.
     let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
+    // A subscription takes a moment to reach the server.
+    std::thread::sleep(Duration::from_millis(300));
     let (s, v) = server.request("POST", &format!("/v1/sims/{id}/reset"), None);
     assert_eq!(s, 200, "{v}");
     assert!(v["step"].as_u64().unwrap() < 10);

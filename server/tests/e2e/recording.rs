@@ -370,7 +370,7 @@ fn replays_republish_sessions_under_a_replay_id_with_live_like_control() {
     // From the command line, beside a live simulation of the same scenario.
     let live = server.create(&scenario_text("paper-case-1.json"));
     let mut child = Command::new(env!("CARGO_BIN_EXE_usmd"))
-        .args(["replay", file.to_str().unwrap(), "--rate", "4", "--start", "1", "--end", "2"])
+        .args(["replay", file.to_str().unwrap(), "--rate", "1", "--start", "1", "--end", "2"])
         .args(["--zenoh-connect", &server.zenoh])
         .env("RUST_LOG", "warn")
         .stdout(std::process::Stdio::piped())
