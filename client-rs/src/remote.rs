@@ -123,16 +123,23 @@ pub async fn run(client: &Client, sim: &str, steps: u64, keep_states: bool) -> R
     let mut states = client.subscribe_state(sim).await?;
     let mut events = client.subscribe_events(sim).await?;
     // Subscriptions take a moment to reach the server; in lockstep the first state would
-    // otherwise be missed (and resending the command would take a second step).
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // otherwise be missed (and resending the command would take a second step). Free-running
+    // states keep coming, and every step waited is a step without control.
+    if stack.clock == ClockMode::Lockstep {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
     let mut report = RemoteReport::default();
     let timeout = Duration::from_secs(10);
     let mut state = match (stack.clock, info.state.clone()) {
         (ClockMode::Lockstep, Some(s)) => s,
-        _ => states
-            .recv_timeout(timeout)
-            .await
-            .ok_or_else(|| ClientError::Rejected { sim: sim.to_owned(), message: "no state within 10 s".into() })?,
+        _ => {
+            let first = states
+                .recv_timeout(timeout)
+                .await
+                .ok_or_else(|| ClientError::Rejected { sim: sim.to_owned(), message: "no state within 10 s".into() })?;
+            // Free-running: start from the newest state, not one queued while we waited.
+            states.try_latest().unwrap_or(first)
+        }
     };
     for _ in 0..steps {
         let cmd = stack.command_for(&state)?;
