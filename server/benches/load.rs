@@ -6,6 +6,8 @@
 //! USM_BENCH_SIMS=500 cargo bench -p usm-server --bench load
 //! USM_BENCH_SUBSCRIBE=0 ...: nobody subscribes to the states (they are still published),
 //! which shows the server's own capacity without the subscriber's CPU on the same 2 cores.
+//! USM_BENCH_USMD=PATH: run that usmd binary instead of this build's (A/B comparisons).
+//! USM_BENCH_ZENOH_CONFIG=FILE: passed to usmd as --zenoh-config.
 //!
 //! Everything runs on 127.0.0.1 with ports chosen here; every loop is bounded in time.
 
@@ -41,6 +43,7 @@ struct Figures {
     mean_rtf: f64,
     late_fraction: f64,
     cpu_cores: f64,
+    subscriber_cores: f64,
     p50_us: f64,
     p99_us: f64,
 }
@@ -48,9 +51,13 @@ struct Figures {
 fn run(n: usize, subscribe: bool) -> Figures {
     let http_port = free_port();
     let zenoh = format!("tcp/127.0.0.1:{}", free_port());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_usmd"))
+    let usmd = std::env::var("USM_BENCH_USMD").unwrap_or_else(|_| env!("CARGO_BIN_EXE_usmd").to_owned());
+    let mut child = Command::new(usmd)
         .args(["serve", "--http", &format!("127.0.0.1:{http_port}"), "--zenoh-listen", &zenoh, "--server-id", "bench"])
         .args(["--max-sims", "5000"])
+        .args(
+            std::env::var("USM_BENCH_ZENOH_CONFIG").map(|f| vec!["--zenoh-config".to_string(), f]).unwrap_or_default(),
+        )
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()
@@ -108,6 +115,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let v0 = sims(&agent);
     let (late0, steps0) = late_total(&v0);
     let cpu0 = cpu_seconds(child.id());
+    let own0 = cpu_seconds(std::process::id());
     count.store(0, Ordering::Relaxed);
     latencies.lock().unwrap().clear();
     let t0 = Instant::now();
@@ -115,6 +123,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let wall = t0.elapsed().as_secs_f64();
     let received = count.load(Ordering::Relaxed);
     let cpu1 = cpu_seconds(child.id());
+    let own1 = cpu_seconds(std::process::id());
     let v1 = sims(&agent);
     let (late1, steps1) = late_total(&v1);
     let rtfs: Vec<f64> =
@@ -131,6 +140,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
         mean_rtf: rtfs.iter().sum::<f64>() / rtfs.len().max(1) as f64,
         late_fraction: (late1 - late0) as f64 / (steps1 - steps0).max(1) as f64,
         cpu_cores: (cpu1 - cpu0) / wall,
+        subscriber_cores: (own1 - own0) / wall,
         p50_us: pct(0.5),
         p99_us: pct(0.99),
     }
@@ -148,13 +158,13 @@ fn main() {
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
     println!(
-        "{:>6} {:>14} {:>14} {:>9} {:>9} {:>10} {:>9} {:>9} {:>9}",
-        "sims", "states/s", "expected/s", "min rtf", "mean rtf", "late %", "cpu cores", "p50 us", "p99 us"
+        "{:>6} {:>14} {:>14} {:>9} {:>9} {:>10} {:>9} {:>9} {:>9} {:>9}",
+        "sims", "states/s", "expected/s", "min rtf", "mean rtf", "late %", "cpu cores", "sub cores", "p50 us", "p99 us"
     );
     for n in counts {
         let f = run(n, subscribe);
         println!(
-            "{:>6} {:>14.0} {:>14} {:>9.4} {:>9.4} {:>10.4} {:>9.2} {:>9.0} {:>9.0}",
+            "{:>6} {:>14.0} {:>14} {:>9.4} {:>9.4} {:>10.4} {:>9.2} {:>9.2} {:>9.0} {:>9.0}",
             f.sims,
             f.state_rate,
             f.sims * 50,
@@ -162,6 +172,7 @@ fn main() {
             f.mean_rtf,
             100.0 * f.late_fraction,
             f.cpu_cores,
+            f.subscriber_cores,
             f.p50_us,
             f.p99_us
         );

@@ -65,6 +65,12 @@ pub struct StepOutput {
     pub events: Vec<v1::Event>,
 }
 
+impl StepOutput {
+    pub fn is_empty(&self) -> bool {
+        self.state.is_none() && self.events.is_empty()
+    }
+}
+
 /// Run state of a hosted simulation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Status {

@@ -38,22 +38,63 @@ pub struct Entry {
     /// `hosted`'s lock so that resume and the worker agree.
     pub queued: AtomicBool,
     pub deleted: AtomicBool,
+    /// What was produced and not yet published, in the order it was produced: the scheduler
+    /// publishes a burst's states after the burst, and anyone else publishing for this
+    /// simulation sends these first, so that a subscriber never sees a state older than
+    /// the one before it.
+    outbox: Mutex<Vec<StepOutput>>,
+    /// Held by whoever is publishing the outbox, across the puts (not `outbox` itself: a
+    /// worker queueing a step must never wait for Zenoh).
+    publishing: Mutex<()>,
 }
 
+/// Most outputs an outbox keeps: past it the oldest state without events is dropped (the
+/// publisher fell behind; states, like Zenoh's droppable samples, may be lost, events not).
+const MAX_OUTBOX: usize = 256;
+
 impl Entry {
-    /// Publish what a step or a command produced.
-    pub fn publish(&self, out: StepOutput) {
-        if let Some(s) = out.state {
-            if let Err(e) = self.state_pub.put(s.encode_to_vec()).wait() {
-                tracing::warn!(sim = %self.id, "publishing state: {e}");
+    /// Queue what a step or a command produced; call it with `hosted` locked, so that the
+    /// queue is in the order the outputs were made.
+    pub fn enqueue(&self, out: StepOutput) {
+        if !out.is_empty() {
+            let mut outbox = self.outbox.lock();
+            if outbox.len() >= MAX_OUTBOX {
+                if let Some(i) = outbox.iter().position(|o| o.events.is_empty()) {
+                    outbox.remove(i);
+                }
             }
-        }
-        for ev in out.events {
-            self.publish_event(&ev);
+            outbox.push(out);
         }
     }
 
+    /// Publish everything queued, in order.
+    pub fn flush(&self) {
+        // Two flushes never interleave their messages.
+        let _publishing = self.publishing.lock();
+        let outbox = std::mem::take(&mut *self.outbox.lock());
+        for out in outbox {
+            if let Some(s) = out.state {
+                if let Err(e) = self.state_pub.put(s.encode_to_vec()).wait() {
+                    tracing::warn!(sim = %self.id, "publishing state: {e}");
+                }
+            }
+            for ev in out.events {
+                self.put_event(&ev);
+            }
+        }
+    }
+
+    /// Publish what a step or a command produced, after anything still queued.
+    pub fn publish(&self, out: StepOutput) {
+        self.enqueue(out);
+        self.flush();
+    }
+
     pub fn publish_event(&self, ev: &v1::Event) {
+        self.publish(StepOutput { state: None, events: vec![ev.clone()] });
+    }
+
+    fn put_event(&self, ev: &v1::Event) {
         if let Err(e) = self.events_pub.put(ev.encode_to_vec()).wait() {
             tracing::warn!(sim = %self.id, "publishing event: {e}");
         }
@@ -270,6 +311,8 @@ impl Registry {
             worker: self.scheduler.pick_worker(),
             queued: AtomicBool::new(false),
             deleted: AtomicBool::new(false),
+            outbox: Mutex::new(Vec::new()),
+            publishing: Mutex::new(()),
         });
         {
             let mut sims = self.sims.write();
@@ -385,8 +428,9 @@ impl Registry {
             }
         }
         let info = h.info(&self.server_id);
+        entry.enqueue(out);
         drop(h);
-        entry.publish(out);
+        entry.flush();
         Ok(info)
     }
 

@@ -4,6 +4,15 @@
 //! at `deadline + period`, so that time does not drift. A step that ends after its next
 //! deadline counts as late; a simulation more than a second behind is resynchronised.
 //!
+//! Bursts: a worker sleeps at least [`QUANTUM`] between two wake-ups and then steps every
+//! simulation due within [`COALESCE`]; the states of a burst are published together after
+//! it (at most [`MAX_HELD`] at a time). Measured on the 2-core machine (BENCHMARKS.md): each
+//! wake-up after an idle sleep finds the caches cold (a step costs about 14 us instead of 8),
+//! and back-to-back publications let Zenoh put many states into one batch (one socket write
+//! and one wake-up of the transmit thread instead of one each). A step thus runs up to one
+//! quantum after its deadline, never more than `COALESCE` before it; the simulated result
+//! does not depend on either.
+//!
 //! Channel policy: each worker's inbox is an unbounded std channel of *commands to the
 //! worker* (schedule this simulation, stop), not of data: at most one message per
 //! simulation state change, bounded by the number of simulations.
@@ -26,6 +35,16 @@ use crate::registry::Entry;
 /// and saves one wake-up per step (hundreds of simulations per worker otherwise mean tens of
 /// thousands of futex sleeps per second).
 const COALESCE: Duration = Duration::from_micros(500);
+
+/// Shortest sleep between two bursts of a worker.
+const QUANTUM: Duration = Duration::from_millis(1);
+
+/// Most step outputs a worker holds before publishing them (bounds the added latency to
+/// about this many steps).
+const MAX_HELD: usize = 64;
+
+/// Bursts of at most this many outputs are published by the worker itself.
+const PUBLISH_INLINE: usize = 4;
 
 enum Msg {
     Schedule(Arc<Entry>),
@@ -67,6 +86,7 @@ struct Worker {
 pub struct Scheduler {
     workers: Vec<Worker>,
     threads: Mutex<Vec<JoinHandle<()>>>,
+    publisher: Mutex<Option<JoinHandle<()>>>,
     stopping: Arc<AtomicBool>,
 }
 
@@ -75,17 +95,29 @@ impl Scheduler {
         let stopping = Arc::new(AtomicBool::new(false));
         let mut ws = Vec::new();
         let mut threads = Vec::new();
+        let (publish_tx, publish_rx) = channel::<Vec<Arc<Entry>>>();
+        let publisher = std::thread::Builder::new().name("usm-publisher".into()).spawn(move || {
+            // Ends when every worker has gone (their senders dropped).
+            while let Ok(entries) = publish_rx.recv() {
+                for e in entries {
+                    e.flush();
+                }
+            }
+        })?;
         for i in 0..workers.max(1) {
             let (tx, rx) = channel();
             let load = Arc::new(AtomicUsize::new(0));
             let l = load.clone();
             let stop = stopping.clone();
+            let out = publish_tx.clone();
             threads.push(
-                std::thread::Builder::new().name(format!("usm-worker-{i}")).spawn(move || run_worker(rx, l, stop))?,
+                std::thread::Builder::new()
+                    .name(format!("usm-worker-{i}"))
+                    .spawn(move || run_worker(rx, out, l, stop))?,
             );
             ws.push(Worker { tx, load });
         }
-        Ok(Self { workers: ws, threads: Mutex::new(threads), stopping })
+        Ok(Self { workers: ws, threads: Mutex::new(threads), publisher: Mutex::new(Some(publisher)), stopping })
     }
 
     /// The least loaded worker, for a new simulation.
@@ -117,19 +149,37 @@ impl Scheduler {
                 tracing::warn!("a scheduler worker did not stop in time");
             }
         }
+        if let Some(p) = self.publisher.lock().take() {
+            while !p.is_finished() && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(2));
+            }
+            if p.is_finished() {
+                let _ = p.join();
+            } else {
+                tracing::warn!("the publisher did not finish in time");
+            }
+        }
     }
 }
 
-fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBool>) {
+fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBool>) {
     let mut heap: BinaryHeap<Due> = BinaryHeap::new();
+    // Simulations with outputs queued in their outbox during this burst.
+    let mut held: Vec<Arc<Entry>> = Vec::with_capacity(MAX_HELD);
+    let mut last_wake = Instant::now();
     let mut seq = 0u64;
     let mut push = |heap: &mut BinaryHeap<Due>, deadline: Instant, entry: Arc<Entry>| {
         seq += 1;
         heap.push(Due { deadline, seq, entry });
     };
     loop {
+        let now = Instant::now();
+        let burst_over = heap.peek().is_none_or(|d| d.deadline > now + COALESCE);
+        if burst_over || held.len() >= MAX_HELD {
+            flush(&mut held, &out);
+        }
         // Drain the inbox without blocking when work is due; otherwise sleep on it until
-        // the earliest deadline.
+        // the earliest deadline, but at least until one quantum after the last wake-up.
         let now = Instant::now();
         let msg = match heap.peek() {
             Some(d) if d.deadline <= now + COALESCE => match rx.try_recv() {
@@ -137,9 +187,12 @@ fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBoo
                 Err(TryRecvError::Empty) => None,
                 Err(TryRecvError::Disconnected) => return,
             },
-            Some(d) => match rx.recv_timeout(d.deadline - now) {
+            Some(d) => match rx.recv_timeout(d.deadline.max(last_wake + QUANTUM).saturating_duration_since(now)) {
                 Ok(m) => Some(m),
-                Err(RecvTimeoutError::Timeout) => None,
+                Err(RecvTimeoutError::Timeout) => {
+                    last_wake = Instant::now();
+                    None
+                }
                 Err(RecvTimeoutError::Disconnected) => return,
             },
             None => match rx.recv_timeout(Duration::from_millis(200)) {
@@ -149,7 +202,10 @@ fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBoo
             },
         };
         match msg {
-            Some(Msg::Stop) => return,
+            Some(Msg::Stop) => {
+                flush(&mut held, &out);
+                return;
+            }
             Some(Msg::Schedule(e)) => {
                 load.fetch_add(1, Ordering::Relaxed);
                 let now = Instant::now();
@@ -166,6 +222,7 @@ fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBoo
             None => {}
         }
         if stopping.load(Ordering::Acquire) {
+            flush(&mut held, &out);
             return;
         }
         let now = Instant::now();
@@ -174,7 +231,11 @@ fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBoo
             continue;
         }
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
-        match tick(&entry, deadline) {
+        let (next, produced) = tick(&entry, deadline);
+        if produced {
+            held.push(entry.clone());
+        }
+        match next {
             Some(next) => push(&mut heap, next, entry),
             None => {
                 load.fetch_sub(1, Ordering::Relaxed);
@@ -183,16 +244,30 @@ fn run_worker(rx: Receiver<Msg>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBoo
     }
 }
 
-/// One step of a scheduled simulation; returns its next deadline, or None when it leaves
-/// the queue (deleted, paused, faulted, lockstep).
-fn tick(entry: &Arc<Entry>, deadline: Instant) -> Option<Instant> {
+/// Publish a burst's outputs: a few at once here (the lowest latency), more by the
+/// publisher thread, so that a Zenoh put that blocks (a full transmit queue) never holds up
+/// the steps of this worker's other simulations.
+fn flush(held: &mut Vec<Arc<Entry>>, out: &Sender<Vec<Arc<Entry>>>) {
+    if held.len() <= PUBLISH_INLINE {
+        for e in held.drain(..) {
+            e.flush();
+        }
+    } else {
+        let _ = out.send(std::mem::replace(held, Vec::with_capacity(MAX_HELD)));
+    }
+}
+
+/// One step of a scheduled simulation; returns its next deadline (None when it leaves the
+/// queue: deleted, paused, faulted, lockstep) and whether the step queued something in the
+/// simulation's outbox, to publish after the burst.
+fn tick(entry: &Arc<Entry>, deadline: Instant) -> (Option<Instant>, bool) {
     if entry.deleted.load(Ordering::Acquire) {
-        return None;
+        return (None, false);
     }
     let mut h = entry.hosted.lock();
     if !h.is_scheduled() {
         entry.queued.store(false, Ordering::Release);
-        return None;
+        return (None, false);
     }
     let period = h.period();
     let start = Instant::now();
@@ -217,7 +292,8 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> Option<Instant> {
     if !keep {
         entry.queued.store(false, Ordering::Release);
     }
+    let produced = !out.is_empty();
+    entry.enqueue(out);
     drop(h);
-    entry.publish(out);
-    keep.then_some(next)
+    (keep.then_some(next), produced)
 }
