@@ -5,13 +5,15 @@
 //! deadline counts as late; a simulation more than a second behind is resynchronised.
 //!
 //! Bursts: a worker sleeps at least [`QUANTUM`] between two wake-ups and then steps every
-//! simulation due within [`COALESCE`]; the states of a burst are published together after
-//! it (at most [`MAX_HELD`] at a time). Measured on the 2-core machine (BENCHMARKS.md): each
-//! wake-up after an idle sleep finds the caches cold (a step costs about 14 us instead of 8),
-//! and back-to-back publications let Zenoh put many states into one batch (one socket write
-//! and one wake-up of the transmit thread instead of one each). A step thus runs up to one
-//! quantum after its deadline, never more than `COALESCE` before it; the simulated result
-//! does not depend on either.
+//! simulation due within [`COALESCE`]. The first [`PUBLISH_INLINE`] outputs of a burst are
+//! published by the worker right after their step; the rest wait in their simulations'
+//! outboxes until the burst ends and go through one publisher thread (at most [`MAX_HELD`]
+//! per hand-off), so that a Zenoh put that blocks on a full transmit queue never holds up
+//! this worker's other steps. Measured on the 2-core machine (BENCHMARKS.md): each wake-up
+//! after an idle sleep finds the caches cold (a step costs about 14 us instead of 8), and
+//! back-to-back puts share Zenoh batches (one socket write and one wake-up of its transmit
+//! thread for many states). A step thus runs up to one quantum after its deadline and never
+//! more than `COALESCE` before it; the simulated result depends on neither.
 //!
 //! Channel policy: each worker's inbox is an unbounded std channel of *commands to the
 //! worker* (schedule this simulation, stop), not of data: at most one message per
@@ -43,7 +45,7 @@ const QUANTUM: Duration = Duration::from_millis(1);
 /// about this many steps).
 const MAX_HELD: usize = 64;
 
-/// Bursts of at most this many outputs are published by the worker itself.
+/// The first outputs of each burst that the worker publishes itself, right after the step.
 const PUBLISH_INLINE: usize = 4;
 
 enum Msg {
@@ -167,6 +169,7 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
     // Simulations with outputs queued in their outbox during this burst.
     let mut held: Vec<Arc<Entry>> = Vec::with_capacity(MAX_HELD);
     let mut last_wake = Instant::now();
+    let mut burst_outputs = 0usize;
     let mut seq = 0u64;
     let mut push = |heap: &mut BinaryHeap<Due>, deadline: Instant, entry: Arc<Entry>| {
         seq += 1;
@@ -176,7 +179,10 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
         let now = Instant::now();
         let burst_over = heap.peek().is_none_or(|d| d.deadline > now + COALESCE);
         if burst_over || held.len() >= MAX_HELD {
-            flush(&mut held, &out);
+            hand_off(&mut held, &out);
+        }
+        if burst_over {
+            burst_outputs = 0;
         }
         // Drain the inbox without blocking when work is due; otherwise sleep on it until
         // the earliest deadline, but at least until one quantum after the last wake-up.
@@ -203,7 +209,7 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
         };
         match msg {
             Some(Msg::Stop) => {
-                flush(&mut held, &out);
+                hand_off(&mut held, &out);
                 return;
             }
             Some(Msg::Schedule(e)) => {
@@ -222,7 +228,7 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
             None => {}
         }
         if stopping.load(Ordering::Acquire) {
-            flush(&mut held, &out);
+            hand_off(&mut held, &out);
             return;
         }
         let now = Instant::now();
@@ -233,7 +239,14 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
         let (next, produced) = tick(&entry, deadline);
         if produced {
-            held.push(entry.clone());
+            // The first few outputs of a burst go out at once (the lowest latency); the
+            // rest wait for the burst's end and go through the publisher thread.
+            if burst_outputs < PUBLISH_INLINE {
+                entry.flush();
+            } else {
+                held.push(entry.clone());
+            }
+            burst_outputs += 1;
         }
         match next {
             Some(next) => push(&mut heap, next, entry),
@@ -244,15 +257,10 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
     }
 }
 
-/// Publish a burst's outputs: a few at once here (the lowest latency), more by the
-/// publisher thread, so that a Zenoh put that blocks (a full transmit queue) never holds up
-/// the steps of this worker's other simulations.
-fn flush(held: &mut Vec<Arc<Entry>>, out: &Sender<Vec<Arc<Entry>>>) {
-    if held.len() <= PUBLISH_INLINE {
-        for e in held.drain(..) {
-            e.flush();
-        }
-    } else {
+/// Give the held simulations to the publisher thread, so that a Zenoh put that blocks (a
+/// full transmit queue) never holds up the steps of this worker's other simulations.
+fn hand_off(held: &mut Vec<Arc<Entry>>, out: &Sender<Vec<Arc<Entry>>>) {
+    if !held.is_empty() {
         let _ = out.send(std::mem::replace(held, Vec::with_capacity(MAX_HELD)));
     }
 }
