@@ -30,25 +30,7 @@ use usm_proto::Message;
 pub use usm_proto::v1::{ControlAction, JointCommandKind, SimInfo, State};
 
 /// Key expressions of the Zenoh interface (ARCHITECTURE.md).
-pub mod keys {
-    pub fn state(id: &str) -> String {
-        format!("usm/v1/sims/{id}/state")
-    }
-    pub fn events(id: &str) -> String {
-        format!("usm/v1/sims/{id}/events")
-    }
-    pub fn cmd(id: &str, kind: &str) -> String {
-        format!("usm/v1/sims/{id}/cmd/{kind}")
-    }
-    pub fn info(id: &str) -> String {
-        format!("usm/v1/sims/{id}/info")
-    }
-    pub fn control(id: &str) -> String {
-        format!("usm/v1/sims/{id}/control")
-    }
-    pub const ALL_SIMS: &str = "usm/v1/sims/*";
-    pub const ALL_SERVERS: &str = "usm/v1/servers/*";
-}
+pub use usm_proto::keys;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {

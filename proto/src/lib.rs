@@ -15,6 +15,8 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "
 
 pub use prost::Message;
 
+pub mod keys;
+
 use usm_core::sim::StepError;
 
 /// A command payload that does not fit the simulation.

@@ -358,7 +358,7 @@ async fn create_sim(State(st): State<ApiState>, headers: HeaderMap, body: Body) 
     let text = text.to_owned();
     // Declaring Zenoh resources blocks briefly: keep it off the async workers.
     let result =
-        tokio::task::spawn_blocking(move || reg.create(&text).map(|e| e.hosted.lock().info(&reg.server_id))).await;
+        tokio::task::spawn_blocking(move || reg.create(&text).map(|e| e.hosted.lock().summary(&reg.server_id))).await;
     match result {
         Ok(Ok(info)) => {
             let v = view(info);
@@ -373,14 +373,14 @@ async fn create_sim(State(st): State<ApiState>, headers: HeaderMap, body: Body) 
 #[utoipa::path(get, path = "/v1/sims", responses((status = 200, body = SimList)))]
 async fn list_sims(State(st): State<ApiState>) -> Json<SimList> {
     let reg = &st.registry;
-    let sims = reg.list().iter().map(|e| view(e.hosted.lock().info(&reg.server_id))).collect();
+    let sims = reg.list().iter().map(|e| view(e.hosted.lock().summary(&reg.server_id))).collect();
     Json(SimList { server_id: reg.server_id.clone(), sims })
 }
 
 #[utoipa::path(get, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
 async fn get_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     match st.registry.get(&id) {
-        Some(e) => Json(view(e.hosted.lock().info(&st.registry.server_id))).into_response(),
+        Some(e) => Json(view(e.hosted.lock().summary(&st.registry.server_id))).into_response(),
         None => Problem::from(RegistryError::NotFound(id)).into_response(),
     }
 }

@@ -581,7 +581,18 @@ impl Hosted {
     }
 
     /// Info for queries and REST.
+    /// Everything a client may ask for: status, counters, the scenario and the current state.
     pub fn info(&self, server_id: &str) -> v1::SimInfo {
+        v1::SimInfo {
+            scenario_json: self.scenario.to_json(),
+            state: Some(self.state_message()),
+            ..self.summary(server_id)
+        }
+    }
+
+    /// The status and counters only (what the REST views show): cheap enough to take for
+    /// every simulation of a list under each one's lock.
+    pub fn summary(&self, server_id: &str) -> v1::SimInfo {
         let model = self.sim.model();
         v1::SimInfo {
             sim_id: self.id.clone(),
@@ -600,13 +611,13 @@ impl Hosted {
             commands_rejected: self.commands_rejected,
             step_hz: self.sim.step_hz(),
             publish_hz: self.scenario.rates.publish_hz,
-            scenario_json: self.scenario.to_json(),
+            scenario_json: String::new(),
             fault: self.fault.clone().unwrap_or_default(),
             recording: self.recording.as_ref().map(Recording::name).unwrap_or_default(),
             recording_lost: self.recording_lost_before + self.recording.as_ref().map_or(0, |r| r.lost),
             replay_id: String::new(),
             replay_of: String::new(),
-            state: Some(self.state_message()),
+            state: None,
         }
     }
 }

@@ -9,7 +9,7 @@ pub mod batch;
 pub mod bus;
 pub mod config;
 pub mod hosted;
-pub mod keys;
+pub use usm_proto::keys;
 pub mod record;
 pub mod registry;
 pub mod replay;

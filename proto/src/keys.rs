@@ -1,4 +1,5 @@
-//! Zenoh key expressions: part of the product (ARCHITECTURE.md lists them).
+//! Zenoh key expressions: part of the product (ARCHITECTURE.md lists them). One module
+//! for the server and the clients, so that they cannot drift apart.
 
 pub const ROOT: &str = "usm/v1";
 
