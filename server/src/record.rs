@@ -450,15 +450,7 @@ impl Recorder {
     pub fn stop(&self, timeout: Duration) {
         let _ = self.tx.send(Job::Stop);
         if let Some(t) = self.thread.lock().take() {
-            let end = Instant::now() + timeout;
-            while !t.is_finished() && Instant::now() < end {
-                std::thread::sleep(Duration::from_millis(5));
-            }
-            if t.is_finished() {
-                let _ = t.join();
-            } else {
-                tracing::warn!("the recorder did not finish its files in time");
-            }
+            crate::scheduler::join_until(t, Instant::now() + timeout, "the recorder (finishing its files)");
         }
     }
 }

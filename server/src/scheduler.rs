@@ -142,25 +142,23 @@ impl Scheduler {
         let deadline = Instant::now() + timeout;
         let threads = std::mem::take(&mut *self.threads.lock());
         for t in threads {
-            while !t.is_finished() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(2));
-            }
-            if t.is_finished() {
-                let _ = t.join();
-            } else {
-                tracing::warn!("a scheduler worker did not stop in time");
-            }
+            join_until(t, deadline, "a scheduler worker");
         }
         if let Some(p) = self.publisher.lock().take() {
-            while !p.is_finished() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(2));
-            }
-            if p.is_finished() {
-                let _ = p.join();
-            } else {
-                tracing::warn!("the publisher did not finish in time");
-            }
+            join_until(p, deadline, "the publisher");
         }
+    }
+}
+
+/// Join a thread that was asked to stop, waiting at most until `deadline`.
+pub(crate) fn join_until(t: JoinHandle<()>, deadline: Instant, what: &str) {
+    while !t.is_finished() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    if t.is_finished() {
+        let _ = t.join();
+    } else {
+        tracing::warn!("{what} did not stop in time");
     }
 }
 
