@@ -19,7 +19,8 @@ pub struct ServeArgs {
     /// REST API address.
     #[arg(long, env = "USMD_HTTP")]
     pub http: Option<SocketAddr>,
-    /// Zenoh listen endpoint ("none" for no listener).
+    /// Zenoh listen endpoint ("none" for no listener). Default tcp/127.0.0.1:7447, or with
+    /// --zenoh-config the listen endpoints of that file.
     #[arg(long, env = "USMD_ZENOH_LISTEN")]
     pub zenoh_listen: Option<String>,
     /// Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7448.
@@ -121,7 +122,11 @@ impl ServeConfig {
             None => FileConfig::default(),
         };
         let d = Limits::default();
-        let listen = args.zenoh_listen.or(file.zenoh_listen).unwrap_or_else(|| DEFAULT_ZENOH_LISTEN.to_owned());
+        let zenoh_config = args.zenoh_config.or(file.zenoh_config);
+        // A user's Zenoh config keeps its own listen endpoints unless --zenoh-listen is given.
+        let listen = args.zenoh_listen.or(file.zenoh_listen).unwrap_or_else(|| {
+            if zenoh_config.is_some() { "none" } else { DEFAULT_ZENOH_LISTEN }.to_owned()
+        });
         let server_id = args.server_id.or(file.server_id).unwrap_or_else(random_id);
         anyhow::ensure!(
             !server_id.is_empty() && server_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
@@ -141,7 +146,7 @@ impl ServeConfig {
             } else {
                 args.zenoh_connect
             },
-            zenoh_config: args.zenoh_config.or(file.zenoh_config),
+            zenoh_config,
             demo: args.demo || file.demo.unwrap_or(false),
             api_token: args.api_token.or(file.api_token).filter(|t| !t.is_empty()),
             limits: Limits {

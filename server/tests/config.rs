@@ -66,4 +66,19 @@ fn a_zenoh_config_file_is_passed_through_and_explicit_endpoints_override_it() {
     .unwrap();
     let connect = c.zenoh().unwrap().get_json("connect/endpoints").unwrap();
     assert!(connect.contains("7000") && !connect.contains("7999"), "{connect}");
+    // The file's own listen endpoints stay unless --zenoh-listen is given (TLS listeners
+    // live in such files).
+    let listening = dir.join("listen.json5");
+    std::fs::write(&listening, "{ mode: \"peer\", listen: { endpoints: [\"tls/127.0.0.1:7998\"] } }").unwrap();
+    let c = ServeConfig::resolve(ServeArgs { zenoh_config: Some(listening.clone()), ..Default::default() }).unwrap();
+    let listen = c.zenoh().unwrap().get_json("listen/endpoints").unwrap();
+    assert!(listen.contains("tls/127.0.0.1:7998") && !listen.contains("7447"), "{listen}");
+    let c = ServeConfig::resolve(ServeArgs {
+        zenoh_config: Some(listening),
+        zenoh_listen: Some("tcp/127.0.0.1:7997".into()),
+        ..Default::default()
+    })
+    .unwrap();
+    let listen = c.zenoh().unwrap().get_json("listen/endpoints").unwrap();
+    assert!(listen.contains("7997") && !listen.contains("7998"), "{listen}");
 }
