@@ -124,9 +124,10 @@ impl ServeConfig {
         let d = Limits::default();
         let zenoh_config = args.zenoh_config.or(file.zenoh_config);
         // A user's Zenoh config keeps its own listen endpoints unless --zenoh-listen is given.
-        let listen = args.zenoh_listen.or(file.zenoh_listen).unwrap_or_else(|| {
-            if zenoh_config.is_some() { "none" } else { DEFAULT_ZENOH_LISTEN }.to_owned()
-        });
+        let listen = args
+            .zenoh_listen
+            .or(file.zenoh_listen)
+            .unwrap_or_else(|| if zenoh_config.is_some() { "none" } else { DEFAULT_ZENOH_LISTEN }.to_owned());
         let server_id = args.server_id.or(file.server_id).unwrap_or_else(random_id);
         anyhow::ensure!(
             !server_id.is_empty() && server_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'),
