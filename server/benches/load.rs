@@ -8,6 +8,8 @@
 //! which shows the server's own capacity without the subscriber's CPU on the same 2 cores.
 //! USM_BENCH_USMD=PATH: run that usmd binary instead of this build's (A/B comparisons).
 //! USM_BENCH_ZENOH_CONFIG=FILE: passed to usmd as --zenoh-config.
+//! USM_BENCH_CPU_LATENCY_US=N|off: usmd's --cpu-latency-us (default 0: idle CPUs poll, the
+//! real-time setting; needs root); `off` measures the machine's stock idle behaviour.
 //!
 //! Everything runs on 127.0.0.1 with ports chosen here; every loop is bounded in time.
 
@@ -48,6 +50,15 @@ struct Figures {
     p99_us: f64,
 }
 
+/// usmd's `--cpu-latency-us` for this run, None for `off`.
+fn cpu_latency_us() -> Option<String> {
+    match std::env::var("USM_BENCH_CPU_LATENCY_US") {
+        Ok(v) if v == "off" => None,
+        Ok(v) => Some(v),
+        Err(_) => Some("0".to_owned()),
+    }
+}
+
 fn run(n: usize, subscribe: bool) -> Figures {
     let http_port = free_port();
     let zenoh = format!("tcp/127.0.0.1:{}", free_port());
@@ -58,6 +69,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
         .args(
             std::env::var("USM_BENCH_ZENOH_CONFIG").map(|f| vec!["--zenoh-config".to_string(), f]).unwrap_or_default(),
         )
+        .args(cpu_latency_us().map(|us| vec!["--cpu-latency-us".to_string(), us]).unwrap_or_default())
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()
@@ -65,8 +77,12 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(30) {
-        if lines.next().and_then(Result::ok).is_some_and(|l| l.starts_with("usmd serving")) {
-            break;
+        match lines.next() {
+            Some(Ok(l)) if l.starts_with("usmd serving") => break,
+            Some(_) => {}
+            None => panic!(
+                "usmd exited before serving (its stderr says why; without root use USM_BENCH_CPU_LATENCY_US=off)"
+            ),
         }
     }
     let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
@@ -154,8 +170,9 @@ fn main() {
     };
     let subscribe = std::env::var("USM_BENCH_SUBSCRIBE").map_or(true, |v| v != "0");
     println!(
-        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state; a subscriber to all states in this process: {subscribe}",
-        std::thread::available_parallelism().map_or(0, |n| n.get())
+        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state; a subscriber to all states in this process: {subscribe}; usmd --cpu-latency-us: {}",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        cpu_latency_us().unwrap_or_else(|| "off".to_owned())
     );
     println!(
         "{:>6} {:>14} {:>14} {:>9} {:>9} {:>10} {:>9} {:>9} {:>9} {:>9}",

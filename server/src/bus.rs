@@ -12,7 +12,7 @@ use usm_proto::v1::{self, ControlAction, EventKind};
 use usm_proto::Message;
 use zenoh::Wait;
 
-use crate::hosted::CommandKind;
+use crate::hosted::{CommandKind, StepOutput};
 use crate::keys;
 use crate::registry::{Control, Registry, RegistryError};
 
@@ -66,11 +66,17 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
             let payload = sample.payload().to_bytes();
             match (r.get(sim_id), kind) {
                 (Some(entry), Some(kind)) => {
-                    let result = entry.hosted.lock().command(kind, &payload, &key);
-                    match result {
-                        Ok(out) => entry.publish(out),
-                        Err(ev) => entry.publish_event(&ev),
+                    {
+                        // Queued under the lock: a step of a worker cannot slip its state
+                        // in between the command and what the command produced.
+                        let mut h = entry.hosted.lock();
+                        let out = h.command(kind, &payload, &key).unwrap_or_else(|ev| StepOutput {
+                            state: None,
+                            events: vec![ev],
+                        });
+                        entry.enqueue(out);
                     }
+                    entry.flush();
                 }
                 (Some(entry), None) => {
                     let ev = {
@@ -82,7 +88,7 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
                             &key,
                         )
                     };
-                    entry.publish_event(&ev);
+                    entry.publish_event(ev);
                 }
                 (None, _) => {
                     if answers_for_unknown(&r, sim_id) {

@@ -59,6 +59,12 @@ pub struct ServeArgs {
     /// Where recordings are written and read (created when needed; default ./recordings).
     #[arg(long, env = "USMD_RECORD_DIR")]
     pub record_dir: Option<PathBuf>,
+    /// Hold a Linux PM QoS CPU latency request of this many microseconds while serving
+    /// (/dev/cpu_dma_latency, root by default): 0 keeps idle CPUs polling instead of halting,
+    /// the lowest wake-up latency for real-time steps and publication, at the cost of idle
+    /// power. Off by default.
+    #[arg(long, env = "USMD_CPU_LATENCY_US")]
+    pub cpu_latency_us: Option<u64>,
 }
 
 /// The same settings in a TOML file.
@@ -79,6 +85,7 @@ pub struct FileConfig {
     pub server_id: Option<String>,
     pub shutdown_timeout: Option<f64>,
     pub record_dir: Option<PathBuf>,
+    pub cpu_latency_us: Option<u64>,
 }
 
 /// Limits reported in errors when hit.
@@ -110,6 +117,7 @@ pub struct ServeConfig {
     pub server_id: String,
     pub shutdown_timeout_s: f64,
     pub record_dir: PathBuf,
+    pub cpu_latency_us: Option<u64>,
 }
 
 impl ServeConfig {
@@ -160,6 +168,7 @@ impl ServeConfig {
             server_id,
             shutdown_timeout_s: args.shutdown_timeout.or(file.shutdown_timeout).unwrap_or(5.0).clamp(0.1, 600.0),
             record_dir: args.record_dir.or(file.record_dir).unwrap_or_else(|| PathBuf::from("recordings")),
+            cpu_latency_us: args.cpu_latency_us.or(file.cpu_latency_us),
         })
     }
 

@@ -580,7 +580,6 @@ impl Hosted {
         Ok(self.event(EventKind::RateChanged, format!("real-time factor set to {rtf}"), ""))
     }
 
-    /// Info for queries and REST.
     /// Everything a client may ask for: status, counters, the scenario and the current state.
     pub fn info(&self, server_id: &str) -> v1::SimInfo {
         v1::SimInfo {

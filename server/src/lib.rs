@@ -8,6 +8,7 @@ pub mod api;
 pub mod batch;
 pub mod bus;
 pub mod config;
+pub mod cpu_latency;
 pub mod hosted;
 pub use usm_proto::keys;
 pub mod record;

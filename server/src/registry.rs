@@ -42,7 +42,7 @@ pub struct Entry {
     /// publishes a burst's states after the burst, and anyone else publishing for this
     /// simulation sends these first, so that a subscriber never sees a state older than
     /// the one before it.
-    outbox: Mutex<Vec<StepOutput>>,
+    outbox: Mutex<Outbox>,
     /// Held by whoever is publishing the outbox, across the puts (not `outbox` itself: a
     /// worker queueing a step must never wait for Zenoh).
     publishing: Mutex<()>,
@@ -52,26 +52,41 @@ pub struct Entry {
 /// publisher fell behind; states, like Zenoh's droppable samples, may be lost, events not).
 const MAX_OUTBOX: usize = 256;
 
+/// The outputs of one simulation not yet published: first in, first out, bounded by
+/// [`MAX_OUTBOX`] for states (an output that carries events is never dropped).
+#[derive(Debug, Default)]
+struct Outbox(Vec<StepOutput>);
+
+impl Outbox {
+    fn push(&mut self, out: StepOutput) {
+        if out.is_empty() {
+            return;
+        }
+        if self.0.len() >= MAX_OUTBOX {
+            if let Some(i) = self.0.iter().position(|o| o.events.is_empty()) {
+                self.0.remove(i);
+            }
+        }
+        self.0.push(out);
+    }
+
+    fn take(&mut self) -> Vec<StepOutput> {
+        std::mem::take(&mut self.0)
+    }
+}
+
 impl Entry {
     /// Queue what a step or a command produced; call it with `hosted` locked, so that the
     /// queue is in the order the outputs were made.
     pub fn enqueue(&self, out: StepOutput) {
-        if !out.is_empty() {
-            let mut outbox = self.outbox.lock();
-            if outbox.len() >= MAX_OUTBOX {
-                if let Some(i) = outbox.iter().position(|o| o.events.is_empty()) {
-                    outbox.remove(i);
-                }
-            }
-            outbox.push(out);
-        }
+        self.outbox.lock().push(out);
     }
 
     /// Publish everything queued, in order.
     pub fn flush(&self) {
         // Two flushes never interleave their messages.
         let _publishing = self.publishing.lock();
-        let outbox = std::mem::take(&mut *self.outbox.lock());
+        let outbox = self.outbox.lock().take();
         for out in outbox {
             if let Some(s) = out.state {
                 if let Err(e) = self.state_pub.put(s.encode_to_vec()).wait() {
@@ -90,8 +105,8 @@ impl Entry {
         self.flush();
     }
 
-    pub fn publish_event(&self, ev: &v1::Event) {
-        self.publish(StepOutput { state: None, events: vec![ev.clone()] });
+    pub fn publish_event(&self, ev: v1::Event) {
+        self.publish(StepOutput { state: None, events: vec![ev] });
     }
 
     fn put_event(&self, ev: &v1::Event) {
@@ -214,7 +229,7 @@ impl Registry {
         let ev = h.event(EventKind::Recording, format!("recording to {name}"), "start");
         h.record_event(&ev);
         drop(h);
-        entry.publish_event(&ev);
+        entry.publish_event(ev);
         Ok(name)
     }
 
@@ -230,7 +245,7 @@ impl Registry {
             h.record_event(&ev);
             (h.take_recording(), ev)
         };
-        entry.publish_event(&ev);
+        entry.publish_event(ev);
         let rec = rec.ok_or_else(|| RegistryError::Conflict(format!("simulation {id} is not recording")))?;
         let name = rec.name();
         rec.close(CLOSE_TIMEOUT).map_err(RegistryError::Recording)?;
@@ -311,7 +326,7 @@ impl Registry {
             worker: self.scheduler.pick_worker(),
             queued: AtomicBool::new(false),
             deleted: AtomicBool::new(false),
-            outbox: Mutex::new(Vec::new()),
+            outbox: Mutex::new(Outbox::default()),
             publishing: Mutex::new(()),
         });
         {
@@ -325,7 +340,7 @@ impl Registry {
             }
             sims.insert(id.clone(), entry.clone());
         }
-        entry.publish_event(&created);
+        entry.publish_event(created);
         // Publish the initial state so that subscribers see step 0.
         let initial = entry.hosted.lock().state_message();
         entry.publish(StepOutput { state: Some(initial), events: Vec::new() });
@@ -351,7 +366,7 @@ impl Registry {
             h.record_event(&ev);
             (ev, h.take_recording())
         };
-        entry.publish_event(&ev);
+        entry.publish_event(ev);
         if let Some(rec) = rec {
             let name = rec.name();
             if let Err(e) = rec.close(CLOSE_TIMEOUT) {
@@ -472,5 +487,50 @@ impl Registry {
         for e in all {
             e.deleted.store(true, Ordering::Release);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn state(step: u64) -> StepOutput {
+        StepOutput { state: Some(v1::State { step, ..Default::default() }), events: Vec::new() }
+    }
+
+    fn steps(outs: &[StepOutput]) -> Vec<u64> {
+        outs.iter().map(|o| o.state.as_ref().map_or(u64::MAX, |s| s.step)).collect()
+    }
+
+    #[test]
+    fn outbox_keeps_the_order_of_production_and_skips_empty_outputs() {
+        let mut o = Outbox::default();
+        o.push(state(1));
+        o.push(StepOutput::default());
+        o.push(StepOutput { state: None, events: vec![v1::Event { message: "paused".into(), ..Default::default() }] });
+        o.push(state(2));
+        let out = o.take();
+        assert_eq!(steps(&out), [1, u64::MAX, 2]);
+        assert_eq!(out[1].events[0].message, "paused");
+        assert!(o.take().is_empty());
+    }
+
+    #[test]
+    fn a_full_outbox_drops_its_oldest_plain_state_never_an_event() {
+        let mut o = Outbox::default();
+        let ev = v1::Event { message: "reset".into(), ..Default::default() };
+        o.push(StepOutput { state: Some(v1::State { step: 0, ..Default::default() }), events: vec![ev] });
+        for k in 1..=(MAX_OUTBOX as u64 + 10) {
+            o.push(state(k));
+        }
+        let out = o.take();
+        assert_eq!(out.len(), MAX_OUTBOX);
+        // The event-carrying output stays at the head and the newest MAX_OUTBOX - 1 states
+        // follow it: states 1..=11 were dropped.
+        assert_eq!(out[0].events.len(), 1);
+        let kept = steps(&out[1..]);
+        assert_eq!(kept.first(), Some(&12));
+        assert_eq!(kept.last(), Some(&(MAX_OUTBOX as u64 + 10)));
+        assert!(kept.windows(2).all(|w| w[0] + 1 == w[1]));
     }
 }

@@ -25,6 +25,15 @@ pub async fn run(
     config: ServeConfig,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
+    // Held until this function returns: the request ends with the server.
+    let _cpu_latency = match config.cpu_latency_us {
+        Some(us) => {
+            let req = crate::cpu_latency::hold(us)?;
+            tracing::info!(latency_us = req.latency_us, "holding a CPU latency request");
+            Some(req)
+        }
+        None => None,
+    };
     let zc = config.zenoh()?;
     let session = zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
     let scheduler = Scheduler::new(config.workers).context("starting the scheduler")?;

@@ -14,6 +14,7 @@ fn example_config_parses() {
     assert_eq!(c.zenoh_listen.as_deref(), Some("tcp/127.0.0.1:7447"));
     assert_eq!(c.limits.max_sims, 2000);
     assert!(!c.demo);
+    assert_eq!(c.cpu_latency_us, None);
     assert!(c.zenoh().is_ok());
 }
 
@@ -30,6 +31,8 @@ fn command_line_wins_over_the_file_and_unknown_keys_fail() {
     assert_eq!(c.http.port(), 9999);
     assert_eq!(c.limits.max_sims, 7);
     assert_eq!(c.server_id, "lab1");
+    let c = ServeConfig::resolve(ServeArgs { cpu_latency_us: Some(0), ..Default::default() }).unwrap();
+    assert_eq!(c.cpu_latency_us, Some(0));
 
     let dir = std::env::temp_dir().join(format!("usmd-cfg-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
