@@ -65,6 +65,19 @@ pub struct ServeArgs {
     /// power. Off by default.
     #[arg(long, env = "USMD_CPU_LATENCY_US")]
     pub cpu_latency_us: Option<u64>,
+    /// How scheduler workers group wake-ups and publications: `coarse` (1 ms bursts, for
+    /// CPUs that halt when idle) or `fine` (0.2 ms bursts, every state published at once).
+    /// Default: fine with --cpu-latency-us, else coarse.
+    #[arg(long, env = "USMD_PACING", value_enum)]
+    pub pacing: Option<PacingChoice>,
+}
+
+/// The scheduler's pacing preset ([`crate::scheduler::Pacing`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PacingChoice {
+    Coarse,
+    Fine,
 }
 
 /// The same settings in a TOML file.
@@ -86,6 +99,7 @@ pub struct FileConfig {
     pub shutdown_timeout: Option<f64>,
     pub record_dir: Option<PathBuf>,
     pub cpu_latency_us: Option<u64>,
+    pub pacing: Option<PacingChoice>,
 }
 
 /// Limits reported in errors when hit.
@@ -118,6 +132,8 @@ pub struct ServeConfig {
     pub shutdown_timeout_s: f64,
     pub record_dir: PathBuf,
     pub cpu_latency_us: Option<u64>,
+    /// None: chosen from `cpu_latency_us`.
+    pub pacing: Option<PacingChoice>,
 }
 
 impl ServeConfig {
@@ -169,6 +185,7 @@ impl ServeConfig {
             shutdown_timeout_s: args.shutdown_timeout.or(file.shutdown_timeout).unwrap_or(5.0).clamp(0.1, 600.0),
             record_dir: args.record_dir.or(file.record_dir).unwrap_or_else(|| PathBuf::from("recordings")),
             cpu_latency_us: args.cpu_latency_us.or(file.cpu_latency_us),
+            pacing: args.pacing.or(file.pacing),
         })
     }
 

@@ -4,16 +4,21 @@
 //! at `deadline + period`, so that time does not drift. A step that ends after its next
 //! deadline counts as late; a simulation more than a second behind is resynchronised.
 //!
-//! Bursts: a worker sleeps at least [`QUANTUM`] between two wake-ups and then steps every
-//! simulation due within [`COALESCE`]. The first [`PUBLISH_INLINE`] outputs of a burst are
-//! published by the worker right after their step; the rest wait in their simulations'
-//! outboxes until the burst ends and go through one publisher thread (at most [`MAX_HELD`]
-//! per hand-off), so that a Zenoh put that blocks on a full transmit queue never holds up
-//! this worker's other steps. Measured on the 2-core machine (BENCHMARKS.md): each wake-up
-//! after an idle sleep finds the caches cold (a step costs about 14 us instead of 8), and
-//! back-to-back puts share Zenoh batches (one socket write and one wake-up of its transmit
-//! thread for many states). A step thus runs up to one quantum after its deadline and never
-//! more than `COALESCE` before it; the simulated result depends on neither.
+//! Bursts ([`Pacing`]): a worker sleeps at least a quantum between two wake-ups and then
+//! steps every simulation due within a coalescing window, so that a step runs up to one
+//! quantum after its deadline and never more than the window before it; the simulated
+//! result depends on neither. Two presets, measured on the 2-core machine (BENCHMARKS.md):
+//! - [`Pacing::COARSE`], when idle CPUs may halt (the default): 1 ms quantum, 0.5 ms window.
+//!   Each wake-up after an idle sleep there finds the caches cold (a step costs about 14 us
+//!   instead of 8), and back-to-back puts share Zenoh batches. The first 4 outputs of a burst
+//!   are published by the worker right after their step; the rest wait in their
+//!   simulations' outboxes until the burst ends and go through one publisher thread (at most
+//!   [`MAX_HELD`] per hand-off), so that a Zenoh put that blocks on a full transmit queue
+//!   never holds up this worker's other steps.
+//! - [`Pacing::FINE`], when usmd holds a CPU latency request (`--cpu-latency-us`; idle CPUs
+//!   poll): 0.2 ms quantum, 0.1 ms window, every output published right after its step.
+//!   Caches stay warm, and at 500 simulations the latency p50 drops from about 0.5 ms to
+//!   0.12-0.15 ms for the same late steps; with halting CPUs the same preset had more.
 //!
 //! Channel policy: each worker's inbox is an unbounded std channel of *commands to the
 //! worker* (schedule this simulation, stop), not of data: at most one message per
@@ -32,21 +37,30 @@ use usm_core::scenario::ClockMode;
 
 use crate::registry::Entry;
 
-/// Simulations due within this much of now are stepped now instead of sleeping until their
-/// exact deadline: a few hundred microseconds early changes nothing in the simulated result
-/// and saves one wake-up per step (hundreds of simulations per worker otherwise mean tens of
-/// thousands of futex sleeps per second).
-const COALESCE: Duration = Duration::from_micros(500);
+/// How a worker groups its wake-ups and publications (see the module's documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Pacing {
+    /// Shortest sleep between two bursts of a worker.
+    pub quantum: Duration,
+    /// Simulations due within this much of now are stepped now instead of sleeping until
+    /// their exact deadline: a few hundred microseconds early changes nothing in the
+    /// simulated result and saves one wake-up per step.
+    pub coalesce: Duration,
+    /// The first outputs of each burst that the worker publishes itself, right after the
+    /// step; the rest go through the publisher thread at the burst's end.
+    pub publish_inline: usize,
+}
 
-/// Shortest sleep between two bursts of a worker.
-const QUANTUM: Duration = Duration::from_millis(1);
+impl Pacing {
+    pub const COARSE: Self =
+        Self { quantum: Duration::from_millis(1), coalesce: Duration::from_micros(500), publish_inline: 4 };
+    pub const FINE: Self =
+        Self { quantum: Duration::from_micros(200), coalesce: Duration::from_micros(100), publish_inline: usize::MAX };
+}
 
 /// Most step outputs a worker holds before publishing them (bounds the added latency to
 /// about this many steps).
 const MAX_HELD: usize = 64;
-
-/// The first outputs of each burst that the worker publishes itself, right after the step.
-const PUBLISH_INLINE: usize = 4;
 
 enum Msg {
     Schedule(Arc<Entry>),
@@ -93,7 +107,7 @@ pub struct Scheduler {
 }
 
 impl Scheduler {
-    pub fn new(workers: usize) -> std::io::Result<Self> {
+    pub fn new(workers: usize, pacing: Pacing) -> std::io::Result<Self> {
         let stopping = Arc::new(AtomicBool::new(false));
         let mut ws = Vec::new();
         let mut threads = Vec::new();
@@ -115,7 +129,7 @@ impl Scheduler {
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("usm-worker-{i}"))
-                    .spawn(move || run_worker(rx, out, l, stop))?,
+                    .spawn(move || run_worker(rx, out, l, stop, pacing))?,
             );
             ws.push(Worker { tx, load });
         }
@@ -162,7 +176,14 @@ pub(crate) fn join_until(t: JoinHandle<()>, deadline: Instant, what: &str) {
     }
 }
 
-fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicUsize>, stopping: Arc<AtomicBool>) {
+fn run_worker(
+    rx: Receiver<Msg>,
+    out: Sender<Vec<Arc<Entry>>>,
+    load: Arc<AtomicUsize>,
+    stopping: Arc<AtomicBool>,
+    pacing: Pacing,
+) {
+    let Pacing { quantum, coalesce, publish_inline } = pacing;
     let mut heap: BinaryHeap<Due> = BinaryHeap::new();
     // Simulations with outputs queued in their outbox during this burst.
     let mut held: Vec<Arc<Entry>> = Vec::with_capacity(MAX_HELD);
@@ -175,7 +196,7 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
     };
     loop {
         let now = Instant::now();
-        let burst_over = heap.peek().is_none_or(|d| d.deadline > now + COALESCE);
+        let burst_over = heap.peek().is_none_or(|d| d.deadline > now + coalesce);
         if burst_over || held.len() >= MAX_HELD {
             hand_off(&mut held, &out);
         }
@@ -186,12 +207,12 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
         // the earliest deadline, but at least until one quantum after the last wake-up.
         let now = Instant::now();
         let msg = match heap.peek() {
-            Some(d) if d.deadline <= now + COALESCE => match rx.try_recv() {
+            Some(d) if d.deadline <= now + coalesce => match rx.try_recv() {
                 Ok(m) => Some(m),
                 Err(TryRecvError::Empty) => None,
                 Err(TryRecvError::Disconnected) => return,
             },
-            Some(d) => match rx.recv_timeout(d.deadline.max(last_wake + QUANTUM).saturating_duration_since(now)) {
+            Some(d) => match rx.recv_timeout(d.deadline.max(last_wake + quantum).saturating_duration_since(now)) {
                 Ok(m) => Some(m),
                 Err(RecvTimeoutError::Timeout) => {
                     last_wake = Instant::now();
@@ -231,7 +252,7 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
         }
         let now = Instant::now();
         let Some(top) = heap.peek() else { continue };
-        if top.deadline > now + COALESCE {
+        if top.deadline > now + coalesce {
             continue;
         }
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
@@ -239,7 +260,7 @@ fn run_worker(rx: Receiver<Msg>, out: Sender<Vec<Arc<Entry>>>, load: Arc<AtomicU
         if produced {
             // The first few outputs of a burst go out at once (the lowest latency); the
             // rest wait for the burst's end and go through the publisher thread.
-            if burst_outputs < PUBLISH_INLINE {
+            if burst_outputs < publish_inline {
                 entry.flush();
             } else {
                 held.push(entry.clone());

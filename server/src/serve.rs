@@ -9,9 +9,9 @@ use std::time::Duration;
 use anyhow::Context;
 
 use crate::api::{router, ApiState};
-use crate::config::ServeConfig;
+use crate::config::{PacingChoice, ServeConfig};
 use crate::registry::Registry;
-use crate::scheduler::Scheduler;
+use crate::scheduler::{Pacing, Scheduler};
 
 /// The paper's four cases, started by `--demo`.
 pub const DEMO_SCENARIOS: [(&str, &str); 4] = [
@@ -26,7 +26,7 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     // Held until this function returns: the request ends with the server.
-    let _cpu_latency = match config.cpu_latency_us {
+    let cpu_latency = match config.cpu_latency_us {
         Some(us) => {
             let req = crate::cpu_latency::hold(us)?;
             tracing::info!(latency_us = req.latency_us, "holding a CPU latency request");
@@ -36,7 +36,13 @@ pub async fn run(
     };
     let zc = config.zenoh()?;
     let session = zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
-    let scheduler = Scheduler::new(config.workers).context("starting the scheduler")?;
+    // Idle CPUs that poll keep the caches warm: short bursts, every state published at once.
+    let pacing = match (config.pacing, &cpu_latency) {
+        (Some(PacingChoice::Fine), _) | (None, Some(_)) => Pacing::FINE,
+        (Some(PacingChoice::Coarse), _) | (None, None) => Pacing::COARSE,
+    };
+    tracing::debug!(?pacing, "scheduler pacing");
+    let scheduler = Scheduler::new(config.workers, pacing).context("starting the scheduler")?;
     let recorder = crate::record::Recorder::start().context("starting the recorder")?;
     let registry = Arc::new(Registry::new(
         config.server_id.clone(),

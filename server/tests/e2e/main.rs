@@ -413,3 +413,31 @@ fn a_command_between_two_steps_is_applied_at_the_next_step() {
     let st = states.wait_for(T, |s| s.step == k + 1);
     assert_eq!(st.effector_forces, vec![1.5, -0.5, 0.25]);
 }
+
+#[test]
+fn both_pacings_publish_every_state_in_order_at_the_rate() {
+    for pacing in ["coarse", "fine"] {
+        let server = Server::start(&format!("pace_{pacing}"), &["--pacing", pacing]);
+        let z = client(&[&server.zenoh]);
+        let ids: Vec<String> = (0..8).map(|_| server.create(&scenario_text("paper-case-1.json"))).collect();
+        let states: Sub<v1::State> = Sub::new(&z, "usm/v1/sims/*/state");
+        states.next(T);
+        states.drain();
+        let t0 = Instant::now();
+        let mut by_sim: std::collections::HashMap<String, Vec<u64>> = std::collections::HashMap::new();
+        while t0.elapsed() < Duration::from_secs(2) {
+            if let Ok((_, s)) = states.rx.recv_timeout(Duration::from_millis(100)) {
+                by_sim.entry(s.sim_id).or_default().push(s.step);
+            }
+        }
+        for id in &ids {
+            let steps = by_sim.get(id).unwrap_or_else(|| panic!("{pacing}: no state of {id}"));
+            let rate = steps.len() as f64 / 2.0;
+            assert!((40.0..=60.0).contains(&rate), "{pacing}: {id} state rate {rate} Hz");
+            assert!(steps.windows(2).all(|w| w[1] == w[0] + 2), "{pacing}: {id} steps {steps:?}");
+        }
+        let v = server.sim(&ids[0]);
+        let rtf = v["measured_real_time_factor"].as_f64().unwrap();
+        assert!((0.9..=1.1).contains(&rtf), "{pacing}: real-time factor {rtf}");
+    }
+}
