@@ -48,10 +48,17 @@ pub enum ClientError {
     Http { url: String, message: String },
     #[error("{0}")]
     Usage(String),
+    #[error("zenoh config {path}: {reason}")]
+    Config { path: String, reason: String },
+}
+
+/// A Zenoh error's text for a user, without Zenoh's source location.
+fn zenoh_text(e: &zenoh::Error) -> String {
+    usm_proto::keys::zenoh_error_text(&e.to_string()).to_owned()
 }
 
 fn bus(e: zenoh::Error) -> ClientError {
-    ClientError::Bus(e.to_string())
+    ClientError::Bus(zenoh_text(&e))
 }
 
 /// A stream of decoded messages of one key.
@@ -136,7 +143,7 @@ impl Client {
         set(&mut c, "scouting/multicast/enabled", "false")?;
         set(&mut c, "connect/endpoints", &serde_json::to_string(endpoints).unwrap_or_default())?;
         set(&mut c, "connect/timeout_ms", "3000")?;
-        let session = zenoh::open(c).await.map_err(|e| unreachable(e.to_string()))?;
+        let session = zenoh::open(c).await.map_err(|e| unreachable(zenoh_text(&e)))?;
         Ok(Self {
             session,
             rejections: std::sync::Arc::default(),
@@ -148,12 +155,28 @@ impl Client {
 
     /// Connect with a full Zenoh configuration (TLS, access control, a router, ...), used as
     /// it is.
+    /// Connect with a Zenoh config file (json5) as it is: TLS, credentials, a router,
+    /// scouting; `endpoints`, when not empty, replace its `connect/endpoints`. TLS needs this
+    /// crate's `zenoh-tls` feature.
+    pub async fn connect_with_config_file(path: &std::path::Path, endpoints: &[&str]) -> Result<Self, ClientError> {
+        let config_err = |reason: String| ClientError::Config {
+            path: path.display().to_string(),
+            reason: usm_proto::keys::zenoh_error_text(&reason).to_owned(),
+        };
+        let mut c = zenoh::Config::from_file(path).map_err(|e| config_err(e.to_string()))?;
+        if !endpoints.is_empty() {
+            c.insert_json5("connect/endpoints", &serde_json::to_string(endpoints).unwrap_or_default())
+                .map_err(|e| config_err(e.to_string()))?;
+        }
+        Self::connect_with_config(c).await
+    }
+
     pub async fn connect_with_config(config: zenoh::Config) -> Result<Self, ClientError> {
         let endpoints: Vec<String> =
             config.get_json("connect/endpoints").ok().and_then(|j| serde_json::from_str(&j).ok()).unwrap_or_default();
         let session = zenoh::open(config).await.map_err(|e| ClientError::Unreachable {
             endpoints: if endpoints.is_empty() { "(the configured endpoints)".into() } else { endpoints.join(", ") },
-            reason: e.to_string(),
+            reason: zenoh_text(&e),
         })?;
         Ok(Self {
             session,

@@ -19,9 +19,14 @@ use usm_client::{remote, Client};
 #[derive(Parser, Debug)]
 #[command(name = "usm", version, about = "usm-sim client: list, watch, create, steer and control simulations")]
 struct Cli {
-    /// Zenoh endpoint of a usmd server (client mode; no router needed).
-    #[arg(long, global = true, env = "USM_CONNECT", default_value = "tcp/127.0.0.1:7447")]
+    /// Zenoh endpoint of a usmd server (client mode; no router needed). Default
+    /// tcp/127.0.0.1:7447, or with --zenoh-config the file's endpoints.
+    #[arg(long, global = true, env = "USM_CONNECT")]
     connect: Vec<String>,
+    /// A Zenoh config file (json5) used as it is (TLS, credentials, a router); --connect
+    /// replaces its endpoints. TLS needs the `zenoh-tls` feature of usm-client.
+    #[arg(long, global = true, env = "USM_ZENOH_CONFIG")]
+    zenoh_config: Option<std::path::PathBuf>,
     /// REST address of a usmd server (for create and delete).
     #[arg(long, global = true, env = "USM_HTTP", default_value = "http://127.0.0.1:8080")]
     http: String,
@@ -116,7 +121,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         return Ok(());
     }
     let endpoints: Vec<&str> = cli.connect.iter().map(String::as_str).collect();
-    let client = Client::connect(&endpoints).await?.with_http(&cli.http);
+    let client = match &cli.zenoh_config {
+        Some(path) => Client::connect_with_config_file(path, &endpoints).await?,
+        None if endpoints.is_empty() => Client::connect(&["tcp/127.0.0.1:7447"]).await?,
+        None => Client::connect(&endpoints).await?,
+    }
+    .with_http(&cli.http);
     match cli.command {
         Command::List => {
             for s in client.list_servers().await? {

@@ -41,3 +41,33 @@ pub fn parse_sim_key(key: &str) -> Option<(&str, &str)> {
 pub fn issuing_server(sim_id: &str) -> Option<&str> {
     sim_id.rsplit_once('-').map(|(s, _)| s)
 }
+
+/// A Zenoh error's text without the source location Zenoh appends to it
+/// (" at /root/.cargo/registry/.../lib.rs:1484."), which tells a user nothing.
+pub fn zenoh_error_text(text: &str) -> &str {
+    if let Some(i) = text.rfind(" at ") {
+        let tail = text[i + 4..].trim_end_matches('.');
+        if tail
+            .rsplit_once(".rs:")
+            .is_some_and(|(_, line)| !line.is_empty() && line.bytes().all(|b| b.is_ascii_digit()))
+        {
+            return &text[..i];
+        }
+    }
+    text
+}
+
+#[cfg(test)]
+mod error_text_tests {
+    use super::zenoh_error_text;
+
+    #[test]
+    fn strips_only_a_trailing_source_location() {
+        assert_eq!(
+            zenoh_error_text("No such file (os error 2) at /root/.cargo/x/src/lib.rs:1507."),
+            "No such file (os error 2)"
+        );
+        assert_eq!(zenoh_error_text("bad value at line 3"), "bad value at line 3");
+        assert_eq!(zenoh_error_text("plain"), "plain");
+    }
+}

@@ -205,7 +205,9 @@ pub fn zenoh_config(
 ) -> anyhow::Result<zenoh::Config> {
     let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh config: {e}");
     let mut c = match file {
-        Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
+        Some(p) => zenoh::Config::from_file(p).map_err(|e| {
+            anyhow::anyhow!("zenoh config {}: {}", p.display(), usm_proto::keys::zenoh_error_text(&e.to_string()))
+        })?,
         None => {
             let mut c = zenoh::Config::default();
             c.insert_json5("mode", "\"peer\"").map_err(zerr)?;

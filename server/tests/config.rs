@@ -42,6 +42,7 @@ fn command_line_wins_over_the_file_and_unknown_keys_fail() {
     assert!(err.to_string().contains("htpp"), "{err}");
     let bad_id = ServeConfig::resolve(ServeArgs { server_id: Some("a/b".into()), ..Default::default() });
     assert!(bad_id.is_err());
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -84,4 +85,11 @@ fn a_zenoh_config_file_is_passed_through_and_explicit_endpoints_override_it() {
     .unwrap();
     let listen = c.zenoh().unwrap().get_json("listen/endpoints").unwrap();
     assert!(listen.contains("7997") && !listen.contains("7998"), "{listen}");
+    // A broken file names itself and the reason, without Zenoh's source location.
+    let broken = dir.join("broken.json5");
+    std::fs::write(&broken, "{ mode: \"sideways\" }").unwrap();
+    let c = ServeConfig::resolve(ServeArgs { zenoh_config: Some(broken), ..Default::default() }).unwrap();
+    let err = c.zenoh().unwrap_err().to_string();
+    assert!(err.contains("broken.json5") && err.contains("sideways") && !err.contains(".rs:"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }

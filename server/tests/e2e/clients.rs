@@ -192,3 +192,49 @@ fn client_misuse_gets_clear_errors_not_hangs() {
         assert!(err.to_string().contains("running on its clock"), "{err}");
     });
 }
+
+#[test]
+fn the_client_connects_with_a_zenoh_config_file() {
+    let server = Server::start("zcfg", &[]);
+    let dir = std::env::temp_dir().join(format!("usm-client-cfg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let good = dir.join("client.json5");
+    std::fs::write(
+        &good,
+        format!(
+            "{{ mode: \"client\", scouting: {{ multicast: {{ enabled: false }} }}, connect: {{ endpoints: [\"{}\"] }} }}",
+            server.zenoh
+        ),
+    )
+    .unwrap();
+    // The file's endpoint is wrong; the explicit one replaces it.
+    let redirected = dir.join("redirected.json5");
+    std::fs::write(
+        &redirected,
+        "{ mode: \"client\", scouting: { multicast: { enabled: false } }, connect: { endpoints: [\"tcp/127.0.0.1:1\"] } }",
+    )
+    .unwrap();
+    let bad = dir.join("bad.json5");
+    std::fs::write(&bad, "{ mode: \"sideways\" }").unwrap();
+    rt().block_on(async {
+        let id = server.create(&scenario_text("paper-case-1.json"));
+        for client in [
+            Client::connect_with_config_file(&good, &[]).await.unwrap(),
+            Client::connect_with_config_file(&redirected, &[&server.zenoh]).await.unwrap(),
+        ] {
+            let t0 = Instant::now();
+            while !client.list_sims().await.unwrap().contains(&id) {
+                assert!(t0.elapsed() < Duration::from_secs(10), "sim {id} not seen through the config file");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+        match Client::connect_with_config_file(&bad, &[]).await {
+            Err(ClientError::Config { path, reason }) => {
+                assert!(path.ends_with("bad.json5"), "{path}");
+                assert!(!reason.is_empty());
+            }
+            other => panic!("expected a config error, got {:?}", other.map(|_| ())),
+        }
+    });
+    std::fs::remove_dir_all(&dir).unwrap();
+}
