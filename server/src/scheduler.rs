@@ -20,6 +20,11 @@
 //!   Caches stay warm, and at 500 simulations the latency p50 drops from about 0.5 ms to
 //!   0.12-0.15 ms for the same late steps; with halting CPUs the same preset had more.
 //!
+//! In both presets a worker that is catching up (a step starting more than a quantum plus
+//! [`BEHIND_MARGIN`] after its deadline) hands every output to the publisher thread: the
+//! catch-up bursts can fill Zenoh's transmit queue, and a put waiting for room there would
+//! stretch one stall into many late steps.
+//!
 //! Channel policy: each worker's inbox is an unbounded std channel of *commands to the
 //! worker* (schedule this simulation, stop), not of data: at most one message per
 //! simulation state change, bounded by the number of simulations.
@@ -57,6 +62,10 @@ impl Pacing {
     pub const FINE: Self =
         Self { quantum: Duration::from_micros(200), coalesce: Duration::from_micros(100), publish_inline: usize::MAX };
 }
+
+/// A step that starts this long past its deadline plus one quantum means its worker is
+/// catching up; its output then goes through the publisher thread.
+const BEHIND_MARGIN: Duration = Duration::from_millis(1);
 
 /// Most step outputs a worker holds before publishing them (bounds the added latency to
 /// about this many steps).
@@ -259,8 +268,13 @@ fn run_worker(
         let (next, produced) = tick(&entry, deadline);
         if produced {
             // The first few outputs of a burst go out at once (the lowest latency); the
-            // rest wait for the burst's end and go through the publisher thread.
-            if burst_outputs < publish_inline {
+            // rest wait for the burst's end and go through the publisher thread. So do all
+            // outputs while this worker is behind: catching up after a stall sends bursts
+            // that can fill Zenoh's transmit queue, and a put waiting for room there must
+            // not slow the catching up (measured: one 13 ms stall then grew, with every put
+            // inline, into a second of late steps).
+            let behind = Instant::now() > deadline + quantum + BEHIND_MARGIN;
+            if burst_outputs < publish_inline && !behind {
                 entry.flush();
             } else {
                 held.push(entry.clone());
