@@ -40,9 +40,23 @@ fn remote_control_in_lockstep_equals_server_mode_bit_for_bit() {
         assert_eq!(report.steps, steps);
 
         let mut states = client.subscribe_state(&reference).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(200)).await;
-        client.step(&reference, steps as u32).await.unwrap();
+        // The subscription reaches the server some time after it is declared (longer on a
+        // loaded machine): step once until step 1 arrives, resetting when it was missed.
         let mut server_side = Vec::new();
+        let settle = Instant::now() + Duration::from_secs(20);
+        while server_side.is_empty() {
+            assert!(Instant::now() < settle, "no state of the reference simulation");
+            client.step(&reference, 1).await.unwrap();
+            match states.recv_timeout(Duration::from_millis(300)).await {
+                Some(s) if s.step == 1 => server_side.push(s),
+                _ => {
+                    client.reset(&reference).await.unwrap();
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                    let _ = states.try_latest();
+                }
+            }
+        }
+        client.step(&reference, steps as u32 - 1).await.unwrap();
         while server_side.len() < steps as usize {
             let s = states.recv_timeout(Duration::from_secs(10)).await.expect("server-mode states");
             if s.step >= 1 {
@@ -173,7 +187,17 @@ fn client_misuse_gets_clear_errors_not_hangs() {
             .unwrap()
             .id;
         let mut events = client.subscribe_events(&direct).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(200)).await;
+        // Reset (an event of its own) until the events subscription has reached the server.
+        let deadline = Instant::now() + Duration::from_secs(10);
+        loop {
+            client.reset(&direct).await.unwrap();
+            if events.recv_timeout(Duration::from_millis(300)).await.is_some() {
+                break;
+            }
+            assert!(Instant::now() < deadline, "no reset event");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let _ = events.try_latest();
         client.send_effectors(&direct, &[1.0, 2.0]).await.unwrap();
         let ev = events.recv_timeout(Duration::from_secs(10)).await.expect("a rejection event");
         assert!(ev.message.contains("forces") && ev.message.contains("3"), "{}", ev.message);
