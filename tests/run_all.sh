@@ -4,9 +4,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# Also builds the binaries the Python tests run (usmd, usm) for the packages' own tests, with
+# the same features (a separate `cargo build -p` would compile zenoh again).
 cargo test --workspace --locked
-# The Python tests run the `usm` CLI too (cargo test builds usmd, not usm).
-cargo build --locked -p usm-client --bin usm
 
 venv=target/test-venv
 if [ ! -x "$venv/bin/python" ]; then

@@ -1,0 +1,36 @@
+//! The `usm` binary as a user runs it: help, and clear errors for bad files (no server
+//! needed). Also makes `cargo test` build the binary that the Python tests run.
+
+use std::process::{Command, Output};
+
+fn usm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_usm")).args(args).output().expect("running usm")
+}
+
+#[test]
+fn help_lists_the_commands() {
+    let out = usm(&["--help"]);
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for cmd in ["list", "watch", "create", "delete", "step", "dump", "control"] {
+        assert!(text.contains(cmd), "{cmd} missing from:\n{text}");
+    }
+}
+
+#[test]
+fn a_missing_recording_is_a_clear_error() {
+    let out = usm(&["dump", "/nonexistent/usm-session.mcap"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/usm-session.mcap"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn a_missing_zenoh_config_is_a_clear_error() {
+    let out = usm(&["--zenoh-config", "/nonexistent/client.json5", "list"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/client.json5"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
