@@ -1,3 +1,4 @@
+#![allow(clippy::expect_used)]
 //! The `usm` binary as a user runs it: help, and clear errors for bad files (no server
 //! needed). Also makes `cargo test` build the binary that the Python tests run.
 
