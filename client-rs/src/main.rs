@@ -46,31 +46,23 @@ enum Command {
         seconds: Option<f64>,
     },
     /// Create a simulation from a scenario file (REST).
-    Create {
-        scenario: std::path::PathBuf,
-    },
+    Create { scenario: std::path::PathBuf },
     /// Delete a simulation (REST).
-    Delete {
-        sim: String,
-    },
-    Pause {
-        sim: String,
-    },
-    Resume {
-        sim: String,
-    },
-    Reset {
-        sim: String,
-    },
+    Delete { sim: String },
+    /// Pause a simulation (Zenoh control).
+    Pause { sim: String },
+    /// Resume a paused simulation (Zenoh control).
+    Resume { sim: String },
+    /// Back to the initial state, commands cleared (Zenoh control).
+    Reset { sim: String },
+    /// Step a paused or lockstep simulation (Zenoh control).
     Step {
         sim: String,
         #[arg(default_value_t = 1)]
         steps: u32,
     },
     /// Print the states of a recording (MCAP) as JSON lines (exact numbers).
-    Dump {
-        recording: std::path::PathBuf,
-    },
+    Dump { recording: std::path::PathBuf },
     /// Run the paper's control stack here against a direct- or wrench-mode simulation.
     Control {
         sim: String,
@@ -135,13 +127,14 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             for id in client.list_sims().await? {
                 match client.info(&id).await {
                     Ok(i) => out!(
-                        "{id:<24} {:<16} {:<8} {:<8} t = {:>9.2} s  steps {:>8}  rtf {:.3}",
+                        "{id:<24} {:<16} {:<8} {:<8} t = {:>9.2} s  steps {:>8}  rtf {:.3} (last 10 s {:.3})",
                         i.name,
                         i.mode,
                         i.clock,
                         i.time_s,
                         i.step,
-                        i.measured_real_time_factor
+                        i.measured_real_time_factor,
+                        i.recent_real_time_factor
                     ),
                     Err(e) => out!("{id:<24} ({e})"),
                 }

@@ -96,6 +96,9 @@ pub struct RemoteReport {
     /// from it [s], sorted: the control loop's delay (same-machine clocks only).
     pub state_age_s: Vec<f64>,
     pub states: Vec<v1::State>,
+    /// Lockstep states that did not arrive on the subscription and were fetched with
+    /// `info` instead (a subscription that reached the server late).
+    pub fetched: u64,
 }
 
 impl RemoteReport {
@@ -122,12 +125,7 @@ pub async fn run(client: &Client, sim: &str, steps: u64, keep_states: bool) -> R
     let mut stack = RemoteStack::from_info(&info)?;
     let mut states = client.subscribe_state(sim).await?;
     let mut events = client.subscribe_events(sim).await?;
-    // Subscriptions take a moment to reach the server; in lockstep the first state would
-    // otherwise be missed (and resending the command would take a second step). Free-running
-    // states keep coming, and every step waited is a step without control.
-    if stack.clock == ClockMode::Lockstep {
-        tokio::time::sleep(Duration::from_millis(300)).await;
-    }
+    let lockstep = stack.clock == ClockMode::Lockstep;
     let mut report = RemoteReport::default();
     let timeout = Duration::from_secs(10);
     let mut state = match (stack.clock, info.state.clone()) {
@@ -141,21 +139,39 @@ pub async fn run(client: &Client, sim: &str, steps: u64, keep_states: bool) -> R
             states.try_latest().unwrap_or(first)
         }
     };
+    // In lockstep a subscription that has not reached the server yet (it takes a moment
+    // after it is declared, longer on a loaded machine) misses the state a command
+    // produced, and no other state follows: after this long without it, ask for it.
+    let lockstep_probe = Duration::from_millis(250);
     for _ in 0..steps {
         let cmd = stack.command_for(&state)?;
         let sent = Instant::now();
         send(client, sim, &cmd).await?;
         let age_ns = wall_ns() - state.publish_time_ns;
         report.state_age_s.push(age_ns as f64 * 1e-9);
+        let give_up = sent + timeout;
         let next = loop {
+            let wait = if lockstep { lockstep_probe } else { timeout };
             tokio::select! {
-                s = states.recv_timeout(timeout) => {
-                    let s = s.ok_or_else(|| ClientError::Rejected { sim: sim.to_owned(), message: format!("no state after step {} within 10 s", state.step) })?;
-                    if s.step > state.step {
-                        // Free-running: answer the newest state, not a queued older one.
-                        break if stack.clock == ClockMode::Lockstep { s } else { states.try_latest().unwrap_or(s) };
+                s = states.recv_timeout(wait) => match s {
+                    // Free-running: answer the newest state, not a queued older one.
+                    Some(s) if s.step > state.step => break if lockstep { s } else { states.try_latest().unwrap_or(s) },
+                    Some(_) => {}
+                    None => {
+                        if lockstep {
+                            if let Some(s) = client.info(sim).await?.state.filter(|s| s.step > state.step) {
+                                report.fetched += 1;
+                                break s;
+                            }
+                        }
+                        if Instant::now() >= give_up {
+                            return Err(ClientError::Rejected {
+                                sim: sim.to_owned(),
+                                message: format!("no state after step {} within 10 s", state.step),
+                            });
+                        }
                     }
-                }
+                },
                 Some(ev) = events.recv() => {
                     if ev.kind == v1::EventKind::CommandRejected as i32 || ev.kind == v1::EventKind::Fault as i32 {
                         return Err(ClientError::Rejected { sim: sim.to_owned(), message: ev.message });

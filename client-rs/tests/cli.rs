@@ -13,8 +13,17 @@ fn help_lists_the_commands() {
     let out = usm(&["--help"]);
     assert!(out.status.success());
     let text = String::from_utf8_lossy(&out.stdout);
-    for cmd in ["list", "watch", "create", "delete", "step", "dump", "control"] {
-        assert!(text.contains(cmd), "{cmd} missing from:\n{text}");
+    // The lines of the "Commands:" section: name, then what it does.
+    let commands: Vec<(&str, &str)> = text
+        .lines()
+        .skip_while(|l| l.trim() != "Commands:")
+        .skip(1)
+        .take_while(|l| l.starts_with("  "))
+        .filter_map(|l| l.trim().split_once(char::is_whitespace).map(|(c, d)| (c, d.trim())))
+        .collect();
+    for cmd in ["list", "watch", "create", "delete", "pause", "resume", "reset", "step", "dump", "control"] {
+        let described = commands.iter().find(|(c, _)| *c == cmd).map(|(_, d)| *d);
+        assert!(described.is_some_and(|d| !d.is_empty()), "{cmd} missing or undescribed in:\n{text}");
     }
 }
 

@@ -1,6 +1,7 @@
 //! Load bench of `usmd serve`: N concurrent paper-case simulations at 100 Hz in real time,
 //! each publishing state at 50 Hz; prints the sustained figures, the CPU use, and the
-//! state-publication latency to a subscriber in this (another) process.
+//! state-publication latency to a subscriber in this (another) process, and the VM's steal
+//! time over the measured window (time the hypervisor took the CPUs away).
 //!
 //! cargo bench -p usm-server --bench load            (N = 10, 100, 200, ..., 600)
 //! USM_BENCH_SIMS=500 cargo bench -p usm-server --bench load
@@ -38,12 +39,22 @@ fn cpu_seconds(pid: u32) -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
+/// Steal time of all CPUs so far [s]: time the hypervisor ran something else while this VM
+/// wanted to run (the 8th number of /proc/stat's `cpu` line, in 1/100 s).
+fn steal_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let cpu = stat.lines().next().unwrap_or_default();
+    cpu.split_whitespace().nth(8).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0) / 100.0
+}
+
 struct Figures {
     sims: usize,
     state_rate: f64,
+    min_recent_rtf: f64,
     min_rtf: f64,
     mean_rtf: f64,
     late_fraction: f64,
+    steal_fraction: f64,
     cpu_cores: f64,
     subscriber_cores: f64,
     p50_us: f64,
@@ -132,6 +143,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let (late0, steps0) = late_total(&v0);
     let cpu0 = cpu_seconds(child.id());
     let own0 = cpu_seconds(std::process::id());
+    let steal0 = steal_seconds();
     count.store(0, Ordering::Relaxed);
     latencies.lock().unwrap().clear();
     let t0 = Instant::now();
@@ -140,10 +152,14 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let received = count.load(Ordering::Relaxed);
     let cpu1 = cpu_seconds(child.id());
     let own1 = cpu_seconds(std::process::id());
+    let steal1 = steal_seconds();
     let v1 = sims(&agent);
     let (late1, steps1) = late_total(&v1);
-    let rtfs: Vec<f64> =
-        v1["sims"].as_array().unwrap().iter().map(|s| s["measured_real_time_factor"].as_f64().unwrap()).collect();
+    let rtfs_of = |field: &str| -> Vec<f64> {
+        v1["sims"].as_array().unwrap().iter().map(|s| s[field].as_f64().unwrap()).collect()
+    };
+    let (rtfs, recent) = (rtfs_of("measured_real_time_factor"), rtfs_of("recent_real_time_factor"));
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
     let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
     let _ = child.wait();
     let mut l = latencies.lock().unwrap().clone();
@@ -152,9 +168,11 @@ fn run(n: usize, subscribe: bool) -> Figures {
     Figures {
         sims: n,
         state_rate: received as f64 / wall,
+        min_recent_rtf: recent.iter().copied().fold(f64::INFINITY, f64::min),
         min_rtf: rtfs.iter().copied().fold(f64::INFINITY, f64::min),
         mean_rtf: rtfs.iter().sum::<f64>() / rtfs.len().max(1) as f64,
         late_fraction: (late1 - late0) as f64 / (steps1 - steps0).max(1) as f64,
+        steal_fraction: (steal1 - steal0) / (wall * cores),
         cpu_cores: (cpu1 - cpu0) / wall,
         subscriber_cores: (own1 - own0) / wall,
         p50_us: pct(0.5),
@@ -175,19 +193,32 @@ fn main() {
         cpu_latency_us().unwrap_or_else(|| "off".to_owned())
     );
     println!(
-        "{:>6} {:>14} {:>14} {:>9} {:>9} {:>10} {:>9} {:>9} {:>9} {:>9}",
-        "sims", "states/s", "expected/s", "min rtf", "mean rtf", "late %", "cpu cores", "sub cores", "p50 us", "p99 us"
+        "{:>6} {:>10} {:>10} {:>11} {:>9} {:>9} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7}",
+        "sims",
+        "states/s",
+        "expected/s",
+        "min rtf 10s",
+        "min rtf",
+        "mean rtf",
+        "late %",
+        "steal %",
+        "cpu cores",
+        "sub cores",
+        "p50 us",
+        "p99 us"
     );
     for n in counts {
         let f = run(n, subscribe);
         println!(
-            "{:>6} {:>14.0} {:>14} {:>9.4} {:>9.4} {:>10.4} {:>9.2} {:>9.2} {:>9.0} {:>9.0}",
+            "{:>6} {:>10.0} {:>10} {:>11.4} {:>9.4} {:>9.4} {:>8.4} {:>8.3} {:>9.2} {:>9.2} {:>7.0} {:>7.0}",
             f.sims,
             f.state_rate,
             f.sims * 50,
+            f.min_recent_rtf,
             f.min_rtf,
             f.mean_rtf,
             100.0 * f.late_fraction,
+            100.0 * f.steal_fraction,
             f.cpu_cores,
             f.subscriber_cores,
             f.p50_us,

@@ -132,7 +132,10 @@ pub struct SimView {
     pub mode: String,
     pub clock: String,
     pub real_time_factor: f64,
+    /// Simulated s per wall s since the last start, resume, reset or rate change.
     pub measured_real_time_factor: f64,
+    /// Simulated s per wall s over about the last 10 s: what it achieves now.
+    pub recent_real_time_factor: f64,
     pub step: u64,
     pub time_s: f64,
     pub step_hz: u32,
@@ -163,6 +166,7 @@ fn view(info: usm_proto::v1::SimInfo) -> SimView {
         clock: info.clock,
         real_time_factor: info.real_time_factor,
         measured_real_time_factor: info.measured_real_time_factor,
+        recent_real_time_factor: info.recent_real_time_factor,
         step: info.step,
         time_s: info.time_s,
         step_hz: info.step_hz,
@@ -722,16 +726,29 @@ async fn metrics(State(st): State<ApiState>) -> Response {
         "# HELP usm_uptime_seconds Server uptime.\n# TYPE usm_uptime_seconds gauge\nusm_uptime_seconds {}",
         reg.started.elapsed().as_secs_f64()
     );
-    type Row = (String, u64, f64, u64, u64, f64);
+    type Row = (String, u64, f64, u64, u64, f64, f64);
     type Series = (&'static str, &'static str, &'static str, fn(&Row) -> String);
     let mut rows: Vec<Row> = Vec::new();
     for e in reg.list() {
         let h = e.hosted.lock();
-        rows.push((e.id.clone(), h.steps_taken, h.measured_rtf, h.late_steps, h.commands_rejected, h.sim().time_s()));
+        rows.push((
+            e.id.clone(),
+            h.steps_taken,
+            h.rtf.since_start,
+            h.late_steps,
+            h.commands_rejected,
+            h.sim().time_s(),
+            h.rtf.recent,
+        ));
     }
-    let series: [Series; 5] = [
+    let series: [Series; 6] = [
         ("usm_sim_steps_total", "counter", "Steps taken.", |r| r.1.to_string()),
-        ("usm_sim_real_time_factor", "gauge", "Measured real-time factor.", |r| r.2.to_string()),
+        ("usm_sim_real_time_factor", "gauge", "Measured real-time factor since the last (re)start.", |r| {
+            r.2.to_string()
+        }),
+        ("usm_sim_recent_real_time_factor", "gauge", "Measured real-time factor over about the last 10 s.", |r| {
+            r.6.to_string()
+        }),
         ("usm_sim_late_steps_total", "counter", "Steps that ended after their next deadline.", |r| r.3.to_string()),
         ("usm_sim_commands_rejected_total", "counter", "Commands rejected.", |r| r.4.to_string()),
         ("usm_sim_time_seconds", "gauge", "Simulated time.", |r| r.5.to_string()),

@@ -13,9 +13,7 @@ use usm_proto::v1::{self, EventKind, SimStatus};
 use usm_proto::{check_values, decode, CommandError, Message};
 
 use crate::record::{log_time_ns, wall_ns, Recording, Topic};
-
-/// Shortest span over which a real-time factor is reported [s].
-pub const RTF_MIN_SPAN_S: f64 = 1.0;
+use crate::rtf::RtfMeter;
 
 /// Default watchdog timeout of `wrench` and `direct` simulations [s].
 pub const DEFAULT_WATCHDOG_S: f64 = 0.5;
@@ -117,11 +115,8 @@ pub struct Hosted {
     recording_lost_before: u64,
     /// Re-simulation: the watchdog trips only when told to (as recorded), never on time.
     driven: bool,
-    /// (wall, sim time) at the start of the current measurement window.
-    rtf_window: (Instant, f64),
-    /// Start a new window at the next step completion (so that it spans whole periods).
-    rtf_restart: bool,
-    pub measured_rtf: f64,
+    /// The measured real-time factor.
+    pub rtf: RtfMeter,
 }
 
 fn now_ns() -> i64 {
@@ -166,9 +161,7 @@ impl Hosted {
             recording: None,
             recording_lost_before: 0,
             driven: false,
-            rtf_window: (Instant::now(), 0.0),
-            rtf_restart: true,
-            measured_rtf: 0.0,
+            rtf: RtfMeter::new(Instant::now()),
         })
     }
 
@@ -494,7 +487,7 @@ impl Hosted {
             return out;
         }
         self.steps_taken += 1;
-        self.update_rtf(now);
+        self.rtf.step_done(now, self.sim.time_s());
         let hz = f64::from(self.sim.step_hz());
         self.publish_phase += self.scenario.rates.publish_hz / hz;
         // In lockstep the client sets the pace: every step is published.
@@ -506,33 +499,14 @@ impl Hosted {
         out
     }
 
-    fn update_rtf(&mut self, now: Instant) {
-        // Since the last (re)start, resume, reset or rate change: both ends are step
-        // completions, so the simulated time is an exact number of steps and the error is one
-        // step's wake-up jitter over the whole span, which shrinks as the run goes on.
-        if std::mem::take(&mut self.rtf_restart) {
-            self.rtf_window = (now, self.sim.time_s());
-            return;
-        }
-        let (t0, sim0) = self.rtf_window;
-        let wall = now.duration_since(t0).as_secs_f64();
-        if wall >= RTF_MIN_SPAN_S {
-            self.measured_rtf = (self.sim.time_s() - sim0) / wall;
-        }
-    }
-
-    /// Start the measurement window at `start` (the scheduler: one period before the first
-    /// deadline), so that a late first step counts against the real-time factor instead of
-    /// the catch-up after it counting for it.
+    /// Start the measurement window at `start` (see [`RtfMeter::start_at`]).
     pub fn start_rtf_window_at(&mut self, start: Instant) {
-        self.rtf_window = (start, self.sim.time_s());
-        self.rtf_restart = false;
+        self.rtf.start_at(start, self.sim.time_s());
     }
 
     /// Restart the measurement window (after a pause or a rate change).
     pub fn restart_rtf_window(&mut self, now: Instant) {
-        self.rtf_window = (now, self.sim.time_s());
-        self.rtf_restart = true;
+        self.rtf.restart(now, self.sim.time_s());
     }
 
     pub fn pause(&mut self) -> Option<v1::Event> {
@@ -605,7 +579,8 @@ impl Hosted {
             effectors: u32::try_from(model.effector_count()).unwrap_or(u32::MAX),
             step: self.sim.state().step,
             time_s: self.sim.time_s(),
-            measured_real_time_factor: self.measured_rtf,
+            measured_real_time_factor: self.rtf.since_start,
+            recent_real_time_factor: self.rtf.recent,
             late_steps: self.late_steps,
             commands_rejected: self.commands_rejected,
             step_hz: self.sim.step_hz(),

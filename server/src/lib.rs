@@ -15,6 +15,7 @@ pub mod record;
 pub mod registry;
 pub mod replay;
 pub mod resim;
+pub mod rtf;
 pub mod scheduler;
 pub mod serve;
 pub mod session_file;

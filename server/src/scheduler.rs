@@ -265,7 +265,7 @@ fn run_worker(
             continue;
         }
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
-        let (next, produced) = tick(&entry, deadline);
+        let (next, produced, done) = tick(&entry, deadline);
         if produced {
             // The first few outputs of a burst go out at once (the lowest latency); the
             // rest wait for the burst's end and go through the publisher thread. So do all
@@ -273,7 +273,7 @@ fn run_worker(
             // that can fill Zenoh's transmit queue, and a put waiting for room there must
             // not slow the catching up (measured: one 13 ms stall then grew, with every put
             // inline, into a second of late steps).
-            let behind = Instant::now() > deadline + quantum + BEHIND_MARGIN;
+            let behind = done > deadline + quantum + BEHIND_MARGIN;
             if burst_outputs < publish_inline && !behind {
                 entry.flush();
             } else {
@@ -299,16 +299,16 @@ fn hand_off(held: &mut Vec<Arc<Entry>>, out: &Sender<Vec<Arc<Entry>>>) {
 }
 
 /// One step of a scheduled simulation; returns its next deadline (None when it leaves the
-/// queue: deleted, paused, faulted, lockstep) and whether the step queued something in the
-/// simulation's outbox, to publish after the burst.
-fn tick(entry: &Arc<Entry>, deadline: Instant) -> (Option<Instant>, bool) {
+/// queue: deleted, paused, faulted, lockstep), whether the step queued something in the
+/// simulation's outbox, to publish after the burst, and when the step ended.
+fn tick(entry: &Arc<Entry>, deadline: Instant) -> (Option<Instant>, bool, Instant) {
     if entry.deleted.load(Ordering::Acquire) {
-        return (None, false);
+        return (None, false, Instant::now());
     }
     let mut h = entry.hosted.lock();
     if !h.is_scheduled() {
         entry.queued.store(false, Ordering::Release);
-        return (None, false);
+        return (None, false, Instant::now());
     }
     let period = h.period();
     let start = Instant::now();
@@ -336,5 +336,5 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> (Option<Instant>, bool) {
     let produced = !out.is_empty();
     entry.enqueue(out);
     drop(h);
-    (keep.then_some(next), produced)
+    (keep.then_some(next), produced, done)
 }

@@ -101,8 +101,9 @@ fn remote_control_of_a_wrench_mode_simulation_equals_server_mode_too() {
             .await
             .unwrap()
             .id;
-        tokio::time::sleep(Duration::from_millis(200)).await;
+        // At once: remote::run itself copes with a state subscription that reaches the server late.
         let report = remote::run(&client, &id, 150, true).await.unwrap();
+        eprintln!("wrench-mode remote control: {} of 150 states fetched with info", report.fetched);
         let s = usm_core::Scenario::from_json(&scenario_text("paper-case-3.json")).unwrap();
         let mut sim = usm_core::Simulation::new(&s).unwrap();
         for st in &report.states {

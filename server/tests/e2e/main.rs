@@ -439,5 +439,8 @@ fn both_pacings_publish_every_state_in_order_at_the_rate() {
         let v = server.sim(&ids[0]);
         let rtf = v["measured_real_time_factor"].as_f64().unwrap();
         assert!((0.9..=1.1).contains(&rtf), "{pacing}: real-time factor {rtf}");
+        // Over 2 s the recent span is still the whole window.
+        let recent = v["recent_real_time_factor"].as_f64().unwrap();
+        assert!((0.9..=1.1).contains(&recent), "{pacing}: recent real-time factor {recent}");
     }
 }
