@@ -9,6 +9,7 @@
 //! which shows the server's own capacity without the subscriber's CPU on the same 2 cores.
 //! USM_BENCH_USMD=PATH: run that usmd binary instead of this build's (A/B comparisons).
 //! USM_BENCH_ZENOH_CONFIG=FILE: passed to usmd as --zenoh-config.
+//! USM_BENCH_TIMELINE=1: also print when in the window the late steps fell.
 //! USM_BENCH_CPU_LATENCY_US=N|off: usmd's --cpu-latency-us (default 0: idle CPUs poll, the
 //! real-time setting; needs root); `off` measures the machine's stock idle behaviour.
 //!
@@ -147,7 +148,26 @@ fn run(n: usize, subscribe: bool) -> Figures {
     count.store(0, Ordering::Relaxed);
     latencies.lock().unwrap().clear();
     let t0 = Instant::now();
-    std::thread::sleep(Duration::from_secs(10));
+    if std::env::var("USM_BENCH_TIMELINE").is_ok_and(|v| v == "1") {
+        // Where in the window the late steps fell (a stall or spread out); the polling
+        // itself costs usmd a little.
+        let mut prev = late0;
+        let mut bursts = Vec::new();
+        while t0.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(250));
+            let (late, _) = late_total(&sims(&agent));
+            if late > prev {
+                bursts.push(format!("{:.2} s: {}", t0.elapsed().as_secs_f64(), late - prev));
+            }
+            prev = late;
+        }
+        println!(
+            "late steps by quarter second of the window: {}",
+            if bursts.is_empty() { "none".to_owned() } else { bursts.join(", ") }
+        );
+    } else {
+        std::thread::sleep(Duration::from_secs(10));
+    }
     let wall = t0.elapsed().as_secs_f64();
     let received = count.load(Ordering::Relaxed);
     let cpu1 = cpu_seconds(child.id());
