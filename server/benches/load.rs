@@ -1,7 +1,8 @@
 //! Load bench of `usmd serve`: N concurrent paper-case simulations at 100 Hz in real time,
 //! each publishing state at 50 Hz; prints the sustained figures, the CPU use, and the
 //! state-publication latency to a subscriber in this (another) process, and the VM's steal
-//! time over the measured window (time the hypervisor took the CPUs away).
+//! time over the measured window (time the hypervisor took the CPUs away) and the mean
+//! utilisation of usmd's scheduler workers (from its /metrics).
 //!
 //! cargo bench -p usm-server --bench load            (N = 10, 100, 200, ..., 600)
 //! USM_BENCH_SIMS=500 cargo bench -p usm-server --bench load
@@ -56,6 +57,8 @@ struct Figures {
     mean_rtf: f64,
     late_fraction: f64,
     steal_fraction: f64,
+    /// Mean utilisation of the scheduler workers (stepping and publishing).
+    worker_busy: f64,
     cpu_cores: f64,
     subscriber_cores: f64,
     p50_us: f64,
@@ -134,6 +137,17 @@ fn run(n: usize, subscribe: bool) -> Figures {
         let mut r = agent.get(format!("{base}/v1/sims")).call().unwrap();
         serde_json::from_str(&r.body_mut().read_to_string().unwrap()).unwrap()
     };
+    // Sum over the scheduler workers of their busy time [s] and how many there are.
+    let workers_busy = |agent: &ureq::Agent| -> (f64, usize) {
+        let mut r = agent.get(format!("{base}/metrics")).call().unwrap();
+        let text = r.body_mut().read_to_string().unwrap();
+        let busy: Vec<f64> = text
+            .lines()
+            .filter(|l| l.starts_with("usm_worker_busy_seconds_total{"))
+            .filter_map(|l| l.rsplit_once(' ').and_then(|(_, v)| v.parse().ok()))
+            .collect();
+        (busy.iter().sum(), busy.len())
+    };
     let late_total = |v: &serde_json::Value| -> (u64, u64) {
         let a = v["sims"].as_array().unwrap();
         (a.iter().map(|s| s["late_steps"].as_u64().unwrap()).sum(), a.iter().map(|s| s["step"].as_u64().unwrap()).sum())
@@ -145,6 +159,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let cpu0 = cpu_seconds(child.id());
     let own0 = cpu_seconds(std::process::id());
     let steal0 = steal_seconds();
+    let (busy0, _) = workers_busy(&agent);
     count.store(0, Ordering::Relaxed);
     latencies.lock().unwrap().clear();
     let t0 = Instant::now();
@@ -173,6 +188,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let cpu1 = cpu_seconds(child.id());
     let own1 = cpu_seconds(std::process::id());
     let steal1 = steal_seconds();
+    let (busy1, workers) = workers_busy(&agent);
     let v1 = sims(&agent);
     let (late1, steps1) = late_total(&v1);
     let rtfs_of = |field: &str| -> Vec<f64> {
@@ -193,6 +209,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
         mean_rtf: rtfs.iter().sum::<f64>() / rtfs.len().max(1) as f64,
         late_fraction: (late1 - late0) as f64 / (steps1 - steps0).max(1) as f64,
         steal_fraction: (steal1 - steal0) / (wall * cores),
+        worker_busy: (busy1 - busy0) / (wall * workers.max(1) as f64),
         cpu_cores: (cpu1 - cpu0) / wall,
         subscriber_cores: (own1 - own0) / wall,
         p50_us: pct(0.5),
@@ -213,7 +230,7 @@ fn main() {
         cpu_latency_us().unwrap_or_else(|| "off".to_owned())
     );
     println!(
-        "{:>6} {:>10} {:>10} {:>11} {:>9} {:>9} {:>8} {:>8} {:>9} {:>9} {:>7} {:>7}",
+        "{:>6} {:>10} {:>10} {:>11} {:>9} {:>9} {:>8} {:>8} {:>7} {:>9} {:>9} {:>7} {:>7}",
         "sims",
         "states/s",
         "expected/s",
@@ -222,6 +239,7 @@ fn main() {
         "mean rtf",
         "late %",
         "steal %",
+        "busy %",
         "cpu cores",
         "sub cores",
         "p50 us",
@@ -230,7 +248,7 @@ fn main() {
     for n in counts {
         let f = run(n, subscribe);
         println!(
-            "{:>6} {:>10.0} {:>10} {:>11.4} {:>9.4} {:>9.4} {:>8.4} {:>8.3} {:>9.2} {:>9.2} {:>7.0} {:>7.0}",
+            "{:>6} {:>10.0} {:>10} {:>11.4} {:>9.4} {:>9.4} {:>8.4} {:>8.3} {:>7.1} {:>9.2} {:>9.2} {:>7.0} {:>7.0}",
             f.sims,
             f.state_rate,
             f.sims * 50,
@@ -239,6 +257,7 @@ fn main() {
             f.mean_rtf,
             100.0 * f.late_fraction,
             100.0 * f.steal_fraction,
+            100.0 * f.worker_busy,
             f.cpu_cores,
             f.subscriber_cores,
             f.p50_us,

@@ -759,6 +759,21 @@ async fn metrics(State(st): State<ApiState>) -> Response {
             let _ = writeln!(out, "{name}{{sim=\"{}\"}} {}", r.0, f(r));
         }
     }
+    let workers = reg.scheduler.stats();
+    let _ = writeln!(
+        out,
+        "# HELP usm_worker_busy_seconds_total Wall time a scheduler worker spent stepping and publishing (its rate is the worker's utilisation).\n# TYPE usm_worker_busy_seconds_total counter"
+    );
+    for (i, w) in workers.iter().enumerate() {
+        let _ = writeln!(out, "usm_worker_busy_seconds_total{{worker=\"{i}\"}} {}", w.busy_ns as f64 * 1e-9);
+    }
+    let _ = writeln!(
+        out,
+        "# HELP usm_worker_sims Simulations assigned to a scheduler worker.\n# TYPE usm_worker_sims gauge"
+    );
+    for (i, w) in workers.iter().enumerate() {
+        let _ = writeln!(out, "usm_worker_sims{{worker=\"{i}\"}} {}", w.sims);
+    }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }
 

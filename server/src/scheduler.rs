@@ -31,7 +31,7 @@
 
 use std::cmp::Ordering as CmpOrdering;
 use std::collections::BinaryHeap;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{channel, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -104,6 +104,17 @@ impl Ord for Due {
 struct Worker {
     tx: Sender<Msg>,
     load: Arc<AtomicUsize>,
+    busy_ns: Arc<AtomicU64>,
+}
+
+/// What a worker has done so far (the metrics endpoint's figures).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WorkerStats {
+    /// Simulations assigned to it now.
+    pub sims: usize,
+    /// Wall time spent stepping and publishing since the server started [ns]: its rate is
+    /// the worker's utilisation, the headroom left before steps get late.
+    pub busy_ns: u64,
 }
 
 /// Handle to the worker pool.
@@ -133,16 +144,26 @@ impl Scheduler {
             let (tx, rx) = channel();
             let load = Arc::new(AtomicUsize::new(0));
             let l = load.clone();
+            let busy_ns = Arc::new(AtomicU64::new(0));
+            let busy = busy_ns.clone();
             let stop = stopping.clone();
             let out = publish_tx.clone();
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("usm-worker-{i}"))
-                    .spawn(move || run_worker(rx, out, l, stop, pacing))?,
+                    .spawn(move || run_worker(rx, out, l, busy, stop, pacing))?,
             );
-            ws.push(Worker { tx, load });
+            ws.push(Worker { tx, load, busy_ns });
         }
         Ok(Self { workers: ws, threads: Mutex::new(threads), publisher: Mutex::new(Some(publisher)), stopping })
+    }
+
+    /// Per worker, in order.
+    pub fn stats(&self) -> Vec<WorkerStats> {
+        self.workers
+            .iter()
+            .map(|w| WorkerStats { sims: w.load.load(Ordering::Relaxed), busy_ns: w.busy_ns.load(Ordering::Relaxed) })
+            .collect()
     }
 
     /// The least loaded worker, for a new simulation.
@@ -189,6 +210,7 @@ fn run_worker(
     rx: Receiver<Msg>,
     out: Sender<Vec<Arc<Entry>>>,
     load: Arc<AtomicUsize>,
+    busy_ns: Arc<AtomicU64>,
     stopping: Arc<AtomicBool>,
     pacing: Pacing,
 ) {
@@ -265,7 +287,9 @@ fn run_worker(
             continue;
         }
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
+        let started = Instant::now();
         let (next, produced, done) = tick(&entry, deadline);
+        let mut busy_until = done;
         if produced {
             // The first few outputs of a burst go out at once (the lowest latency); the
             // rest wait for the burst's end and go through the publisher thread. So do all
@@ -276,11 +300,14 @@ fn run_worker(
             let behind = done > deadline + quantum + BEHIND_MARGIN;
             if burst_outputs < publish_inline && !behind {
                 entry.flush();
+                busy_until = Instant::now();
             } else {
                 held.push(entry.clone());
             }
             burst_outputs += 1;
         }
+        let busy = u64::try_from(busy_until.saturating_duration_since(started).as_nanos()).unwrap_or(u64::MAX);
+        busy_ns.fetch_add(busy, Ordering::Relaxed);
         match next {
             Some(next) => push(&mut heap, next, entry),
             None => {

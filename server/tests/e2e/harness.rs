@@ -127,6 +127,13 @@ impl Server {
         (status, serde_json::from_str(&text).unwrap_or(serde_json::Value::Null))
     }
 
+    /// (status, body as text) of a GET.
+    pub fn get_text(&self, path: &str) -> (u16, String) {
+        let mut resp = Self::agent().get(format!("{}{path}", self.http)).call().unwrap();
+        let status = resp.status().as_u16();
+        (status, resp.body_mut().read_to_string().unwrap_or_default())
+    }
+
     pub fn create(&self, scenario: &str) -> String {
         let (status, v) = self.request("POST", "/v1/sims", Some(scenario));
         assert_eq!(status, 201, "{v}");

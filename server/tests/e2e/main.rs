@@ -444,3 +444,58 @@ fn both_pacings_publish_every_state_in_order_at_the_rate() {
         assert!((0.9..=1.1).contains(&recent), "{pacing}: recent real-time factor {recent}");
     }
 }
+
+/// Prometheus text: (name with labels, value) per sample; every sample's family must have
+/// been declared by HELP and TYPE lines before it.
+fn parse_metrics(text: &str) -> std::collections::BTreeMap<String, f64> {
+    let mut declared = std::collections::BTreeSet::new();
+    let mut samples = std::collections::BTreeMap::new();
+    for line in text.lines() {
+        if let Some(rest) = line.strip_prefix("# TYPE ") {
+            let mut f = rest.split_whitespace();
+            let name = f.next().unwrap().to_owned();
+            assert!(matches!(f.next(), Some("counter" | "gauge")), "{line}");
+            declared.insert(name);
+        } else if !line.starts_with('#') && !line.is_empty() {
+            let (key, value) = line.rsplit_once(' ').unwrap_or_else(|| panic!("{line}"));
+            let family = key.split('{').next().unwrap();
+            assert!(declared.contains(family), "{family} has no TYPE line before {line}");
+            samples.insert(key.to_owned(), value.parse::<f64>().unwrap_or_else(|e| panic!("{line}: {e}")));
+        }
+    }
+    samples
+}
+
+#[test]
+fn metrics_report_every_simulation_and_the_workers() {
+    let server = Server::start("metrics", &["--workers", "2"]);
+    let running: Vec<String> = (0..2).map(|_| server.create(&scenario_text("paper-case-1.json"))).collect();
+    let paused = server.create(&scenario_text("paper-case-2.json"));
+    assert_eq!(server.request("POST", &format!("/v1/sims/{paused}/pause"), None).0, 200);
+    // Long enough for both real-time factors (reported from 1 s on).
+    std::thread::sleep(Duration::from_millis(1600));
+    let (status, text) = server.get_text("/metrics");
+    assert_eq!(status, 200);
+    let m = parse_metrics(&text);
+    let get = |k: &str| *m.get(k).unwrap_or_else(|| panic!("no {k} in\n{text}"));
+    assert_eq!(get("usm_sims"), 3.0);
+    for id in &running {
+        let steps = get(&format!("usm_sim_steps_total{{sim=\"{id}\"}}"));
+        assert!(steps >= 100.0, "{id}: {steps} steps");
+        for rtf in ["usm_sim_real_time_factor", "usm_sim_recent_real_time_factor"] {
+            let v = get(&format!("{rtf}{{sim=\"{id}\"}}"));
+            assert!((0.9..=1.1).contains(&v), "{rtf} of {id}: {v}");
+        }
+        // Present (its value depends on the machine's load).
+        assert!(get(&format!("usm_sim_late_steps_total{{sim=\"{id}\"}}")) >= 0.0);
+    }
+    assert!(get(&format!("usm_sim_steps_total{{sim=\"{paused}\"}}")) < 50.0);
+    // Two workers; the paused simulation waits outside their queues.
+    let workers = ["0", "1"];
+    let sims: f64 = workers.iter().map(|w| get(&format!("usm_worker_sims{{worker=\"{w}\"}}"))).sum();
+    assert_eq!(sims, 2.0);
+    let busy: f64 = workers.iter().map(|w| get(&format!("usm_worker_busy_seconds_total{{worker=\"{w}\"}}"))).sum();
+    let uptime = get("usm_uptime_seconds");
+    // Stepping two paper cases takes well under a core, but it takes some time.
+    assert!(busy > 0.0 && busy < uptime, "workers busy {busy} s in {uptime} s");
+}
