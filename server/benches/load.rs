@@ -10,6 +10,8 @@
 //! which shows the server's own capacity without the subscriber's CPU on the same 2 cores.
 //! USM_BENCH_USMD=PATH: run that usmd binary instead of this build's (A/B comparisons).
 //! USM_BENCH_ZENOH_CONFIG=FILE: passed to usmd as --zenoh-config.
+//! USM_BENCH_SECONDS=S: measure over S seconds after the warm-up (default 10; late steps come
+//! in rare bursts, so a longer window estimates their rate better).
 //! USM_BENCH_TIMELINE=1: also print when in the window the late steps fell.
 //! USM_BENCH_CPU_LATENCY_US=N|off: usmd's --cpu-latency-us (default 0: idle CPUs poll, the
 //! real-time setting; needs root); `off` measures the machine's stock idle behaviour.
@@ -63,6 +65,12 @@ struct Figures {
     subscriber_cores: f64,
     p50_us: f64,
     p99_us: f64,
+}
+
+/// How long the figures are measured, after the warm-up (USM_BENCH_SECONDS, default 10).
+fn measured_window() -> Duration {
+    let s = std::env::var("USM_BENCH_SECONDS").ok().and_then(|v| v.parse::<f64>().ok()).unwrap_or(10.0);
+    Duration::from_secs_f64(s.clamp(1.0, 3600.0))
 }
 
 /// usmd's `--cpu-latency-us` for this run, None for `off`.
@@ -152,7 +160,8 @@ fn run(n: usize, subscribe: bool) -> Figures {
         let a = v["sims"].as_array().unwrap();
         (a.iter().map(|s| s["late_steps"].as_u64().unwrap()).sum(), a.iter().map(|s| s["step"].as_u64().unwrap()).sum())
     };
-    // Warm up, then measure over 10 s.
+    // Warm up, then measure.
+    let window = measured_window();
     std::thread::sleep(Duration::from_secs(4));
     let v0 = sims(&agent);
     let (late0, steps0) = late_total(&v0);
@@ -168,7 +177,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
         // itself costs usmd a little.
         let mut prev = late0;
         let mut bursts = Vec::new();
-        while t0.elapsed() < Duration::from_secs(10) {
+        while t0.elapsed() < window {
             std::thread::sleep(Duration::from_millis(250));
             let (late, _) = late_total(&sims(&agent));
             if late > prev {
@@ -181,7 +190,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
             if bursts.is_empty() { "none".to_owned() } else { bursts.join(", ") }
         );
     } else {
-        std::thread::sleep(Duration::from_secs(10));
+        std::thread::sleep(window);
     }
     let wall = t0.elapsed().as_secs_f64();
     let received = count.load(Ordering::Relaxed);
@@ -225,9 +234,10 @@ fn main() {
     };
     let subscribe = std::env::var("USM_BENCH_SUBSCRIBE").map_or(true, |v| v != "0");
     println!(
-        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state; a subscriber to all states in this process: {subscribe}; usmd --cpu-latency-us: {}",
+        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state; a subscriber to all states in this process: {subscribe}; usmd --cpu-latency-us: {}; measured over {:.0} s after a 4 s warm-up",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
-        cpu_latency_us().unwrap_or_else(|| "off".to_owned())
+        cpu_latency_us().unwrap_or_else(|| "off".to_owned()),
+        measured_window().as_secs_f64()
     );
     println!(
         "{:>6} {:>10} {:>10} {:>11} {:>9} {:>9} {:>8} {:>8} {:>7} {:>9} {:>9} {:>7} {:>7}",
