@@ -769,7 +769,7 @@ async fn metrics(State(st): State<ApiState>) -> Response {
     }
     let _ = writeln!(
         out,
-        "# HELP usm_worker_sims Simulations assigned to a scheduler worker.\n# TYPE usm_worker_sims gauge"
+        "# HELP usm_worker_sims Simulations in a scheduler worker's queue (paused ones are in none).\n# TYPE usm_worker_sims gauge"
     );
     for (i, w) in workers.iter().enumerate() {
         let _ = writeln!(out, "usm_worker_sims{{worker=\"{i}\"}} {}", w.sims);

@@ -110,7 +110,8 @@ struct Worker {
 /// What a worker has done so far (the metrics endpoint's figures).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct WorkerStats {
-    /// Simulations assigned to it now.
+    /// Simulations in its queue now (paused ones, and lockstep ones between step
+    /// requests, are in no queue).
     pub sims: usize,
     /// Wall time spent stepping and publishing since the server started [ns]: its rate is
     /// the worker's utilisation, the headroom left before steps get late.
