@@ -726,37 +726,50 @@ async fn metrics(State(st): State<ApiState>) -> Response {
         "# HELP usm_uptime_seconds Server uptime.\n# TYPE usm_uptime_seconds gauge\nusm_uptime_seconds {}",
         reg.started.elapsed().as_secs_f64()
     );
-    type Row = (String, u64, f64, u64, u64, f64, f64);
-    type Series = (&'static str, &'static str, &'static str, fn(&Row) -> String);
-    let mut rows: Vec<Row> = Vec::new();
-    for e in reg.list() {
-        let h = e.hosted.lock();
-        rows.push((
-            e.id.clone(),
-            h.steps_taken,
-            h.rtf.since_start,
-            h.late_steps,
-            h.commands_rejected,
-            h.sim().time_s(),
-            h.rtf.recent,
-        ));
+    struct Row {
+        sim: String,
+        steps: u64,
+        rtf_since_start: f64,
+        rtf_recent: f64,
+        late_steps: u64,
+        commands_rejected: u64,
+        sim_time_s: f64,
     }
+    type Series = (&'static str, &'static str, &'static str, fn(&Row) -> String);
+    let rows: Vec<Row> = reg
+        .list()
+        .iter()
+        .map(|e| {
+            let h = e.hosted.lock();
+            Row {
+                sim: e.id.clone(),
+                steps: h.steps_taken,
+                rtf_since_start: h.rtf.since_start(),
+                rtf_recent: h.rtf.recent(),
+                late_steps: h.late_steps,
+                commands_rejected: h.commands_rejected,
+                sim_time_s: h.sim().time_s(),
+            }
+        })
+        .collect();
     let series: [Series; 6] = [
-        ("usm_sim_steps_total", "counter", "Steps taken.", |r| r.1.to_string()),
+        ("usm_sim_steps_total", "counter", "Steps taken.", |r| r.steps.to_string()),
         ("usm_sim_real_time_factor", "gauge", "Measured real-time factor since the last (re)start.", |r| {
-            r.2.to_string()
+            r.rtf_since_start.to_string()
         }),
         ("usm_sim_recent_real_time_factor", "gauge", "Measured real-time factor over about the last 10 s.", |r| {
-            r.6.to_string()
+            r.rtf_recent.to_string()
         }),
-        ("usm_sim_late_steps_total", "counter", "Steps that ended after their next deadline.", |r| r.3.to_string()),
-        ("usm_sim_commands_rejected_total", "counter", "Commands rejected.", |r| r.4.to_string()),
-        ("usm_sim_time_seconds", "gauge", "Simulated time.", |r| r.5.to_string()),
+        ("usm_sim_late_steps_total", "counter", "Steps that ended after their next deadline.", |r| {
+            r.late_steps.to_string()
+        }),
+        ("usm_sim_commands_rejected_total", "counter", "Commands rejected.", |r| r.commands_rejected.to_string()),
+        ("usm_sim_time_seconds", "gauge", "Simulated time.", |r| r.sim_time_s.to_string()),
     ];
     for (name, kind, help, f) in series {
         let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}");
         for r in &rows {
-            let _ = writeln!(out, "{name}{{sim=\"{}\"}} {}", r.0, f(r));
+            let _ = writeln!(out, "{name}{{sim=\"{}\"}} {}", r.sim, f(r));
         }
     }
     let workers = reg.scheduler.stats();

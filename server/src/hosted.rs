@@ -505,8 +505,8 @@ impl Hosted {
     }
 
     /// Restart the measurement window (after a pause or a rate change).
-    pub fn restart_rtf_window(&mut self, now: Instant) {
-        self.rtf.restart(now, self.sim.time_s());
+    pub fn restart_rtf_window(&mut self) {
+        self.rtf.restart();
     }
 
     pub fn pause(&mut self) -> Option<v1::Event> {
@@ -519,7 +519,7 @@ impl Hosted {
     pub fn resume(&mut self, now: Instant) -> Option<v1::Event> {
         (self.status == Status::Paused).then(|| {
             self.status = Status::Running;
-            self.restart_rtf_window(now);
+            self.restart_rtf_window();
             // A client that was quiet while paused is not at fault.
             if self.last_command.is_some() {
                 self.last_command = Some(now);
@@ -529,7 +529,7 @@ impl Hosted {
     }
 
     /// Back to the initial state; commands cleared; a faulted simulation runs again.
-    pub fn reset(&mut self, now: Instant) -> v1::Event {
+    pub fn reset(&mut self) -> v1::Event {
         self.sim.set_state(self.initial.clone());
         self.applied = self.sim.control().actuation.clone();
         self.effectors = None;
@@ -543,14 +543,14 @@ impl Hosted {
             self.fault = None;
         }
         self.publish_phase = 1.0;
-        self.restart_rtf_window(now);
+        self.restart_rtf_window();
         self.event(EventKind::Reset, "reset to the initial state", "")
     }
 
-    pub fn set_real_time_factor(&mut self, rtf: f64, now: Instant) -> Result<v1::Event, usm_core::ScenarioError> {
+    pub fn set_real_time_factor(&mut self, rtf: f64) -> Result<v1::Event, usm_core::ScenarioError> {
         usm_core::scenario::check_real_time_factor("real_time_factor", rtf)?;
         self.real_time_factor = rtf;
-        self.restart_rtf_window(now);
+        self.restart_rtf_window();
         Ok(self.event(EventKind::RateChanged, format!("real-time factor set to {rtf}"), ""))
     }
 
@@ -579,8 +579,8 @@ impl Hosted {
             effectors: u32::try_from(model.effector_count()).unwrap_or(u32::MAX),
             step: self.sim.state().step,
             time_s: self.sim.time_s(),
-            measured_real_time_factor: self.rtf.since_start,
-            recent_real_time_factor: self.rtf.recent,
+            measured_real_time_factor: self.rtf.since_start(),
+            recent_real_time_factor: self.rtf.recent(),
             late_steps: self.late_steps,
             commands_rejected: self.commands_rejected,
             step_hz: self.sim.step_hz(),

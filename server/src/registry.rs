@@ -396,7 +396,7 @@ impl Registry {
                 }
             }
             Control::Reset => {
-                out.events.push(h.reset(now));
+                out.events.push(h.reset());
                 out.state = Some(h.state_message());
                 h.record_out(&out);
                 if h.is_scheduled() && !entry.queued.swap(true, Ordering::AcqRel) {
@@ -438,7 +438,7 @@ impl Registry {
                 }
             }
             Control::SetRealTimeFactor(rtf) => {
-                out.events.push(h.set_real_time_factor(rtf, now)?);
+                out.events.push(h.set_real_time_factor(rtf)?);
                 h.record_out(&out);
             }
         }

@@ -192,7 +192,7 @@ pub fn resimulate(rec: &RecordedSession) -> Result<ResimReport, ResimError> {
                         h.trip_watchdog();
                     }
                     Ok(EventKind::Reset) => {
-                        h.reset(now);
+                        h.reset();
                     }
                     Ok(EventKind::Recording) if ev.key == "loss" => report.lossy = true,
                     _ => {}

@@ -288,8 +288,7 @@ fn run_worker(
             continue;
         }
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
-        let started = Instant::now();
-        let (next, produced, done) = tick(&entry, deadline);
+        let Ticked { next, produced, started, done } = tick(&entry, deadline);
         let mut busy_until = done;
         if produced {
             // The first few outputs of a burst go out at once (the lowest latency); the
@@ -326,17 +325,34 @@ fn hand_off(held: &mut Vec<Arc<Entry>>, out: &Sender<Vec<Arc<Entry>>>) {
     }
 }
 
-/// One step of a scheduled simulation; returns its next deadline (None when it leaves the
-/// queue: deleted, paused, faulted, lockstep), whether the step queued something in the
-/// simulation's outbox, to publish after the burst, and when the step ended.
-fn tick(entry: &Arc<Entry>, deadline: Instant) -> (Option<Instant>, bool, Instant) {
+/// What [`tick`] did.
+struct Ticked {
+    /// The next deadline; None when the simulation leaves the queue (deleted, paused,
+    /// faulted, lockstep).
+    next: Option<Instant>,
+    /// Whether the step queued something in the simulation's outbox.
+    produced: bool,
+    /// When the step started and ended (the same instant when there was none to take).
+    started: Instant,
+    done: Instant,
+}
+
+impl Ticked {
+    fn none() -> Self {
+        let now = Instant::now();
+        Self { next: None, produced: false, started: now, done: now }
+    }
+}
+
+/// One step of a scheduled simulation.
+fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
     if entry.deleted.load(Ordering::Acquire) {
-        return (None, false, Instant::now());
+        return Ticked::none();
     }
     let mut h = entry.hosted.lock();
     if !h.is_scheduled() {
         entry.queued.store(false, Ordering::Release);
-        return (None, false, Instant::now());
+        return Ticked::none();
     }
     let period = h.period();
     let start = Instant::now();
@@ -364,5 +380,5 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> (Option<Instant>, bool, Instan
     let produced = !out.is_empty();
     entry.enqueue(out);
     drop(h);
-    (keep.then_some(next), produced, done)
+    Ticked { next: keep.then_some(next), produced, started: start, done }
 }
