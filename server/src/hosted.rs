@@ -59,8 +59,34 @@ enum JointHold {
 #[derive(Debug, Default)]
 pub struct StepOutput {
     /// The state to publish (when the publication rate says so).
-    pub state: Option<v1::State>,
+    pub state: Option<StateOut>,
     pub events: Vec<v1::Event>,
+}
+
+/// A state to publish, encoded at most once: the recording and the publication share the
+/// bytes.
+#[derive(Debug)]
+pub struct StateOut {
+    pub msg: v1::State,
+    encoded: std::cell::OnceCell<Vec<u8>>,
+}
+
+impl From<v1::State> for StateOut {
+    fn from(msg: v1::State) -> Self {
+        Self { msg, encoded: std::cell::OnceCell::new() }
+    }
+}
+
+impl StateOut {
+    /// The protobuf encoding (computed on the first call).
+    pub fn encoded(&self) -> &[u8] {
+        self.encoded.get_or_init(|| self.msg.encode_to_vec())
+    }
+
+    pub fn into_encoded(self) -> Vec<u8> {
+        let Self { msg, encoded } = self;
+        encoded.into_inner().unwrap_or_else(|| msg.encode_to_vec())
+    }
 }
 
 impl StepOutput {
@@ -209,7 +235,7 @@ impl Hosted {
             self.record_event(ev);
         }
         if let Some(st) = &out.state {
-            self.record(Topic::State, st.encode_to_vec());
+            self.record(Topic::State, st.encoded().to_vec());
         }
     }
 
@@ -482,7 +508,7 @@ impl Hosted {
             let msg = format!("simulation faulted: {e}");
             self.fault = Some(msg.clone());
             out.events.push(self.event(EventKind::Fault, msg, ""));
-            out.state = Some(self.state_message());
+            out.state = Some(self.state_message().into());
             self.record_out(&out);
             return out;
         }
@@ -493,7 +519,7 @@ impl Hosted {
         // In lockstep the client sets the pace: every step is published.
         if self.clock == ClockMode::Lockstep || self.publish_phase >= 1.0 - 1e-9 {
             self.publish_phase = (self.publish_phase - 1.0).max(0.0);
-            out.state = Some(self.state_message());
+            out.state = Some(self.state_message().into());
         }
         self.record_out(&out);
         out

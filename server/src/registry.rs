@@ -89,7 +89,7 @@ impl Entry {
         let outbox = self.outbox.lock().take();
         for out in outbox {
             if let Some(s) = out.state {
-                if let Err(e) = self.state_pub.put(s.encode_to_vec()).wait() {
+                if let Err(e) = self.state_pub.put(s.into_encoded()).wait() {
                     tracing::warn!(sim = %self.id, "publishing state: {e}");
                 }
             }
@@ -343,7 +343,7 @@ impl Registry {
         entry.publish_event(created);
         // Publish the initial state so that subscribers see step 0.
         let initial = entry.hosted.lock().state_message();
-        entry.publish(StepOutput { state: Some(initial), events: Vec::new() });
+        entry.publish(StepOutput { state: Some(initial.into()), events: Vec::new() });
         if scheduled {
             self.enqueue(&entry);
         }
@@ -397,7 +397,7 @@ impl Registry {
             }
             Control::Reset => {
                 out.events.push(h.reset());
-                out.state = Some(h.state_message());
+                out.state = Some(h.state_message().into());
                 h.record_out(&out);
                 if h.is_scheduled() && !entry.queued.swap(true, Ordering::AcqRel) {
                     self.scheduler.schedule(entry.clone());
@@ -434,7 +434,7 @@ impl Registry {
                     }
                 }
                 if h.clock != usm_core::scenario::ClockMode::Lockstep {
-                    out.state = Some(h.state_message());
+                    out.state = Some(h.state_message().into());
                 }
             }
             Control::SetRealTimeFactor(rtf) => {
@@ -495,11 +495,11 @@ mod tests {
     use super::*;
 
     fn state(step: u64) -> StepOutput {
-        StepOutput { state: Some(v1::State { step, ..Default::default() }), events: Vec::new() }
+        StepOutput { state: Some(v1::State { step, ..Default::default() }.into()), events: Vec::new() }
     }
 
     fn steps(outs: &[StepOutput]) -> Vec<u64> {
-        outs.iter().map(|o| o.state.as_ref().map_or(u64::MAX, |s| s.step)).collect()
+        outs.iter().map(|o| o.state.as_ref().map_or(u64::MAX, |s| s.msg.step)).collect()
     }
 
     #[test]
@@ -519,7 +519,7 @@ mod tests {
     fn a_full_outbox_drops_its_oldest_plain_state_never_an_event() {
         let mut o = Outbox::default();
         let ev = v1::Event { message: "reset".into(), ..Default::default() };
-        o.push(StepOutput { state: Some(v1::State { step: 0, ..Default::default() }), events: vec![ev] });
+        o.push(StepOutput { state: Some(v1::State { step: 0, ..Default::default() }.into()), events: vec![ev] });
         for k in 1..=(MAX_OUTBOX as u64 + 10) {
             o.push(state(k));
         }
