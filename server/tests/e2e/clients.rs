@@ -118,6 +118,54 @@ fn remote_control_of_a_wrench_mode_simulation_equals_server_mode_too() {
 }
 
 #[test]
+fn lockstep_remote_control_fetches_the_states_its_subscription_misses() {
+    // The server's Zenoh access control drops every state publication (a subscription that
+    // never reaches the server, at its worst): remote::run must get each state the
+    // commands produce with info, and the run must still equal server mode bit for bit.
+    let dir = std::env::temp_dir().join(format!("usm-acl-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("no-states.json5");
+    std::fs::write(
+        &cfg,
+        r#"{
+  mode: "peer",
+  scouting: { multicast: { enabled: false } },
+  access_control: {
+    enabled: true,
+    default_permission: "allow",
+    rules: [{ id: "no states", permission: "deny", flows: ["egress"], messages: ["put"],
+              key_exprs: ["usm/v1/sims/*/state"] }],
+    subjects: [{ id: "loopback", interfaces: ["lo", "lo0"] }],
+    policies: [{ rules: ["no states"], subjects: ["loopback"] }],
+  },
+}"#,
+    )
+    .unwrap();
+    let server = Server::start("acl", &["--zenoh-config", cfg.to_str().unwrap()]);
+    rt().block_on(async {
+        let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
+        let direct = client
+            .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
+            .await
+            .unwrap()
+            .id;
+        let reference =
+            client.create(&scenario_with("paper-case-1.json", json!({"clock": "lockstep"}))).await.unwrap().id;
+        let steps = 6;
+        let report = remote::run(&client, &direct, steps, true).await.unwrap();
+        assert_eq!(report.steps, steps);
+        assert_eq!(report.fetched, steps, "every state came through info");
+        for (i, st) in report.states.iter().enumerate() {
+            let reference_state = client.step(&reference, 1).await.unwrap().state.expect("lockstep info has the state");
+            assert_eq!(st.step, i as u64 + 1);
+            assert_eq!(reference_state.step, st.step);
+            assert_eq!(bits(st), bits(&reference_state), "step {}", st.step);
+        }
+    });
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
 fn free_running_remote_control_keeps_up_and_stays_within_1_cm() {
     let server = Server::start("rtremote", &[]);
     rt().block_on(async {
