@@ -13,6 +13,9 @@
 //! USM_BENCH_SECONDS=S: measure over S seconds after the warm-up (default 10; late steps come
 //! in rare bursts, so a longer window estimates their rate better).
 //! USM_BENCH_TIMELINE=1: also print when in the window the late steps fell.
+//! USM_BENCH_FREEZE_MS=M: stop usmd (SIGSTOP, SIGCONT) for M ms every 10 s of the window
+//! (the first 5 s in), which emulates the VM's pauses (measured here: 25-100 ms of both vCPUs
+//! at once every minute or two) and measures how fast the scheduler catches up after one.
 //! USM_BENCH_CPU_LATENCY_US=N|off: usmd's --cpu-latency-us (default 0: idle CPUs poll, the
 //! real-time setting; needs root); `off` measures the machine's stock idle behaviour.
 //!
@@ -71,6 +74,11 @@ struct Figures {
 fn measured_window() -> Duration {
     let s = std::env::var("USM_BENCH_SECONDS").ok().and_then(|v| v.parse::<f64>().ok()).unwrap_or(10.0);
     Duration::from_secs_f64(s.clamp(1.0, 3600.0))
+}
+
+/// How long to stop usmd every 10 s of the window (USM_BENCH_FREEZE_MS), if at all.
+fn freeze_ms() -> Option<u64> {
+    std::env::var("USM_BENCH_FREEZE_MS").ok().and_then(|v| v.parse().ok()).filter(|&ms| ms > 0)
 }
 
 /// usmd's `--cpu-latency-us` for this run, None for `off`.
@@ -172,6 +180,22 @@ fn run(n: usize, subscribe: bool) -> Figures {
     count.store(0, Ordering::Relaxed);
     latencies.lock().unwrap().clear();
     let t0 = Instant::now();
+    let freezer = freeze_ms().map(|ms| {
+        let pid = child.id().to_string();
+        std::thread::spawn(move || {
+            let mut freezes = 0u32;
+            let mut next = Duration::from_secs(5);
+            while next + Duration::from_millis(ms + 500) < window {
+                std::thread::sleep(next.saturating_sub(t0.elapsed()));
+                let _ = Command::new("kill").args(["-STOP", &pid]).status();
+                std::thread::sleep(Duration::from_millis(ms));
+                let _ = Command::new("kill").args(["-CONT", &pid]).status();
+                freezes += 1;
+                next += Duration::from_secs(10);
+            }
+            freezes
+        })
+    });
     if std::env::var("USM_BENCH_TIMELINE").is_ok_and(|v| v == "1") {
         // Where in the window the late steps fell (a stall or spread out); the polling
         // itself costs usmd a little.
@@ -192,6 +216,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
     } else {
         std::thread::sleep(window);
     }
+    let freezes = freezer.map_or(0, |f| f.join().unwrap());
     let wall = t0.elapsed().as_secs_f64();
     let received = count.load(Ordering::Relaxed);
     let cpu1 = cpu_seconds(child.id());
@@ -210,6 +235,13 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let mut l = latencies.lock().unwrap().clone();
     l.sort_unstable();
     let pct = |p: f64| if l.is_empty() { f64::NAN } else { l[((l.len() - 1) as f64 * p) as usize] as f64 / 1000.0 };
+    if freezes > 0 {
+        println!(
+            "usmd stopped {freezes} times for {} ms: {:.0} late steps per stop",
+            freeze_ms().unwrap_or(0),
+            (late1 - late0) as f64 / f64::from(freezes)
+        );
+    }
     Figures {
         sims: n,
         state_rate: received as f64 / wall,

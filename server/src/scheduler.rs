@@ -25,6 +25,11 @@
 //! catch-up bursts can fill Zenoh's transmit queue, and a put waiting for room there would
 //! stretch one stall into many late steps.
 //!
+//! After a stall (this worker preempted, the process stopped, the VM paused: measured here,
+//! 25-100 ms of both vCPUs every minute or two) a worker steps each simulation it finds late
+//! up to [`CATCH_UP_BATCH`] times in a row, while its data is in the caches, instead of
+//! going round every backlog in deadline order.
+//!
 //! Channel policy: each worker's inbox is an unbounded std channel of *commands to the
 //! worker* (schedule this simulation, stop), not of data: at most one message per
 //! simulation state change, bounded by the number of simulations.
@@ -66,6 +71,9 @@ impl Pacing {
 /// A step that starts this long past its deadline plus one quantum means its worker is
 /// catching up; its output then goes through the publisher thread.
 const BEHIND_MARGIN: Duration = Duration::from_millis(1);
+
+/// Most steps a worker takes in a row of one simulation that is behind its deadlines.
+const CATCH_UP_BATCH: u32 = 10;
 
 /// Most step outputs a worker holds before publishing them (bounds the added latency to
 /// about this many steps).
@@ -288,7 +296,20 @@ fn run_worker(
             continue;
         }
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
-        let Ticked { next, produced, started, done } = tick(&entry, deadline);
+        let Ticked { mut next, mut produced, started, mut done, mut late } = tick(&entry, deadline);
+        // A late step means a stall (of this worker, of the process or of the whole VM):
+        // step the same simulation again at once, while its data is in the caches, until
+        // it is back on time or has had CATCH_UP_BATCH steps. Stepping every backlog in
+        // deadline order instead costs a cold step each (14 against 8 us) and keeps all of
+        // them late for longer (BENCHMARKS.md: late steps per emulated stall).
+        let mut batch = 1;
+        while late && batch < CATCH_UP_BATCH {
+            let Some(n) = next else { break };
+            let t = tick(&entry, n);
+            (next, done, late) = (t.next, t.done, t.late);
+            produced |= t.produced;
+            batch += 1;
+        }
         let mut busy_until = done;
         if produced {
             // The first few outputs of a burst go out at once (the lowest latency); the
@@ -335,12 +356,14 @@ struct Ticked {
     /// When the step started and ended (the same instant when there was none to take).
     started: Instant,
     done: Instant,
+    /// The step ended after its next deadline (real-time clock only).
+    late: bool,
 }
 
 impl Ticked {
     fn none() -> Self {
         let now = Instant::now();
-        Self { next: None, produced: false, started: now, done: now }
+        Self { next: None, produced: false, started: now, done: now, late: false }
     }
 }
 
@@ -359,10 +382,11 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
     let out = h.step(start);
     let fast = h.clock == ClockMode::Fast;
     let done = Instant::now();
+    let late = !fast && done > deadline + period;
     let next = if fast {
         done
     } else {
-        if done > deadline + period {
+        if late {
             h.late_steps += 1;
         }
         let next = deadline + period;
@@ -380,5 +404,5 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
     let produced = !out.is_empty();
     entry.enqueue(out);
     drop(h);
-    Ticked { next: keep.then_some(next), produced, started: start, done }
+    Ticked { next: keep.then_some(next), produced, started: start, done, late }
 }

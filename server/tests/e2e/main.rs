@@ -5,6 +5,7 @@ mod clients;
 mod harness;
 mod recording;
 
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use harness::*;
@@ -393,6 +394,42 @@ fn sigterm_under_load_exits_cleanly() {
     let status = server.terminate();
     assert!(status.success(), "exit status {status:?}");
     assert!(t.elapsed() < Duration::from_secs(10), "took {:?}", t.elapsed());
+}
+
+#[test]
+fn a_stalled_server_catches_up_on_its_absolute_deadlines() {
+    // The whole process stopped for 300 ms (as when the VM is paused): the steps due meanwhile
+    // are late and counted, then caught up at once, so simulated time keeps pace with the
+    // wall clock with no step lost and no drift.
+    let server = Server::start("stall", &[]);
+    let ids: Vec<String> = (0..4).map(|_| server.create(&scenario_text("paper-case-1.json"))).collect();
+    std::thread::sleep(Duration::from_millis(1200));
+    // (wall time at the request's middle [s], simulated time [s], late steps) per simulation.
+    let probe = |t0: Instant| -> Vec<(f64, f64, u64)> {
+        ids.iter()
+            .map(|id| {
+                let before = t0.elapsed().as_secs_f64();
+                let v = server.sim(id);
+                let wall = 0.5 * (before + t0.elapsed().as_secs_f64());
+                (wall, v["time_s"].as_f64().unwrap(), v["late_steps"].as_u64().unwrap())
+            })
+            .collect()
+    };
+    let t0 = Instant::now();
+    let before = probe(t0);
+    let pid = server.child.id().to_string();
+    assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(Command::new("kill").args(["-CONT", &pid]).status().unwrap().success());
+    std::thread::sleep(Duration::from_millis(1000));
+    let after = probe(t0);
+    for ((id, (w0, s0, l0)), (w1, s1, l1)) in ids.iter().zip(before).zip(after) {
+        let lag_s = (w1 - w0) - (s1 - s0);
+        eprintln!("{id}: {} late steps, {:.1} ms behind the wall clock after the stall", l1 - l0, lag_s * 1e3);
+        assert!(lag_s.abs() < 0.05, "{id}: simulated {:.3} s in {:.3} s of wall time", s1 - s0, w1 - w0);
+        // About 29 steps ended more than a period after their deadline.
+        assert!((20..=80).contains(&(l1 - l0)), "{id}: {} late steps", l1 - l0);
+    }
 }
 
 #[test]
