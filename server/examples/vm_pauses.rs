@@ -37,8 +37,10 @@ fn main() -> anyhow::Result<()> {
             })
         })
         .collect();
-    let gaps: Vec<Vec<(Duration, Duration)>> =
-        spinners.into_iter().map(|t| t.join().map_err(|_| anyhow::anyhow!("a spinner panicked"))).collect::<Result<_, _>>()?;
+    let gaps: Vec<Vec<(Duration, Duration)>> = spinners
+        .into_iter()
+        .map(|t| t.join().map_err(|_| anyhow::anyhow!("a spinner panicked")))
+        .collect::<Result<_, _>>()?;
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
     println!("{threads} spinning threads, {seconds:.0} s");
     for (i, g) in gaps.iter().enumerate() {
