@@ -19,18 +19,24 @@ fn bits(s: &v1::State) -> Vec<u64> {
     s.psi.iter().chain(&s.psi_dot).chain(&[p.x, p.y, v.x, v.y]).map(|x| x.to_bits()).collect()
 }
 
+/// Paper case 1 twice in lockstep: in `direct` mode, for a remote stack, and in `server`
+/// mode, the reference (ids in that order).
+async fn direct_and_reference(client: &Client) -> (String, String) {
+    let direct = client
+        .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
+        .await
+        .unwrap()
+        .id;
+    let reference = client.create(&scenario_with("paper-case-1.json", json!({"clock": "lockstep"}))).await.unwrap().id;
+    (direct, reference)
+}
+
 #[test]
 fn remote_control_in_lockstep_equals_server_mode_bit_for_bit() {
     let server = Server::start("remote", &[]);
     rt().block_on(async {
         let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
-        let direct = client
-            .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
-            .await
-            .unwrap()
-            .id;
-        let reference =
-            client.create(&scenario_with("paper-case-1.json", json!({"clock": "lockstep"}))).await.unwrap().id;
+        let (direct, reference) = direct_and_reference(&client).await;
         tokio::time::sleep(Duration::from_millis(300)).await;
         assert!(client.list_sims().await.unwrap().contains(&direct));
         assert!(client.list_servers().await.unwrap().contains(&"remote".to_owned()));
@@ -144,13 +150,7 @@ fn lockstep_remote_control_fetches_the_states_its_subscription_misses() {
     let server = Server::start("acl", &["--zenoh-config", cfg.to_str().unwrap()]);
     rt().block_on(async {
         let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
-        let direct = client
-            .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
-            .await
-            .unwrap()
-            .id;
-        let reference =
-            client.create(&scenario_with("paper-case-1.json", json!({"clock": "lockstep"}))).await.unwrap().id;
+        let (direct, reference) = direct_and_reference(&client).await;
         let steps = 6;
         let report = remote::run(&client, &direct, steps, true).await.unwrap();
         assert_eq!(report.steps, steps);

@@ -5,7 +5,6 @@ mod clients;
 mod harness;
 mod recording;
 
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use harness::*;
@@ -417,10 +416,9 @@ fn a_stalled_server_catches_up_on_its_absolute_deadlines() {
     };
     let t0 = Instant::now();
     let before = probe(t0);
-    let pid = server.child.id().to_string();
-    assert!(Command::new("kill").args(["-STOP", &pid]).status().unwrap().success());
+    server.signal("STOP");
     std::thread::sleep(Duration::from_millis(300));
-    assert!(Command::new("kill").args(["-CONT", &pid]).status().unwrap().success());
+    server.signal("CONT");
     std::thread::sleep(Duration::from_millis(1000));
     let after = probe(t0);
     for ((id, (w0, s0, l0)), (w1, s1, l1)) in ids.iter().zip(before).zip(after) {
