@@ -13,6 +13,7 @@
 //! USM_BENCH_SECONDS=S: measure over S seconds after the warm-up (default 10; late steps come
 //! in rare bursts, so a longer window estimates their rate better).
 //! USM_BENCH_TIMELINE=1: also print when in the window the late steps fell.
+//! USM_BENCH_PERCENTILES=1: also print more latency percentiles (p90 ... max).
 //! USM_BENCH_FREEZE_MS=M: stop usmd (SIGSTOP, SIGCONT) for M ms every 10 s of the window
 //! (the first 5 s in), which emulates the VM's pauses (measured here: 25-100 ms of both vCPUs
 //! at once every minute or two) and measures how fast the scheduler catches up after one.
@@ -235,6 +236,17 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let mut l = latencies.lock().unwrap().clone();
     l.sort_unstable();
     let pct = |p: f64| if l.is_empty() { f64::NAN } else { l[((l.len() - 1) as f64 * p) as usize] as f64 / 1000.0 };
+    if std::env::var("USM_BENCH_PERCENTILES").is_ok_and(|v| v == "1") {
+        println!(
+            "latency [us]: p50 {:.0}, p90 {:.0}, p95 {:.0}, p99 {:.0}, p99.9 {:.0}, max {:.0}",
+            pct(0.5),
+            pct(0.9),
+            pct(0.95),
+            pct(0.99),
+            pct(0.999),
+            pct(1.0)
+        );
+    }
     if freezes > 0 {
         println!(
             "usmd stopped {freezes} times for {} ms: {:.0} late steps per stop",
