@@ -6,6 +6,9 @@
 //! delete simulations over the REST API. [`remote`] runs the paper's control stack in the
 //! client's process with the same `usm-core` code the server runs.
 //!
+//! A process that receives many states should call [`use_recommended_zenoh_runtime`] first
+//! thing in `main` (three Zenoh threads instead of six, one wake-up per batch received instead of two).
+//!
 //! ```no_run
 //! # async fn demo() -> Result<(), usm_client::ClientError> {
 //! let client = usm_client::Client::connect(&["tcp/127.0.0.1:7447"]).await?;
@@ -31,6 +34,7 @@ pub use usm_proto::v1::{ControlAction, JointCommandKind, SimInfo, State};
 
 /// Key expressions of the Zenoh interface (ARCHITECTURE.md).
 pub use usm_proto::keys;
+pub use usm_proto::runtime::{use_recommended_zenoh_runtime, RECOMMENDED_ZENOH_RUNTIME};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {

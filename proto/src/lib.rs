@@ -16,6 +16,7 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "
 pub use prost::Message;
 
 pub mod keys;
+pub mod runtime;
 
 use usm_core::sim::StepError;
 

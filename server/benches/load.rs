@@ -17,6 +17,8 @@
 //! USM_BENCH_FREEZE_MS=M: stop usmd (SIGSTOP, SIGCONT) for M ms every 10 s of the window
 //! (the first 5 s in), which emulates the VM's pauses (measured here: 25-100 ms of both vCPUs
 //! at once every minute or two) and measures how fast the scheduler catches up after one.
+//! ZENOH_RUNTIME=RON: Zenoh's runtime threads, for usmd and this process (default: usm-sim's
+//! recommended runtimes, `usm_proto::runtime`; `()` for Zenoh's defaults).
 //! USM_BENCH_CPU_LATENCY_US=N|off: usmd's --cpu-latency-us (default 0: idle CPUs poll, the
 //! real-time setting; needs root); `off` measures the machine's stock idle behaviour.
 //!
@@ -271,6 +273,9 @@ fn run(n: usize, subscribe: bool) -> Figures {
 }
 
 fn main() {
+    // The subscriber here is set up as usm-client recommends (usmd does the same for
+    // itself); ZENOH_RUNTIME='()' in the environment measures Zenoh's default runtimes.
+    usm_proto::runtime::use_recommended_zenoh_runtime();
     // `cargo bench` passes --bench; ignore arguments.
     let counts: Vec<usize> = match std::env::var("USM_BENCH_SIMS") {
         Ok(v) => v.split(',').filter_map(|x| x.trim().parse().ok()).collect(),

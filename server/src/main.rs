@@ -101,6 +101,8 @@ fn init_logs() {
 }
 
 fn main() -> std::process::ExitCode {
+    // Before any thread starts (see the function's documentation).
+    usm_proto::runtime::use_recommended_zenoh_runtime();
     match real_main() {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {

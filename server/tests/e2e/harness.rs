@@ -38,6 +38,10 @@ pub struct Server {
 
 impl Server {
     pub fn start(server_id: &str, extra: &[&str]) -> Self {
+        Self::start_with_env(server_id, extra, &[])
+    }
+
+    pub fn start_with_env(server_id: &str, extra: &[&str], env: &[(&str, &str)]) -> Self {
         let http_port = free_port();
         let zenoh_port = free_port();
         let zenoh = format!("tcp/127.0.0.1:{zenoh_port}");
@@ -53,6 +57,8 @@ impl Server {
             ])
             .args(extra)
             .env("RUST_LOG", "warn")
+            .env_remove("ZENOH_RUNTIME")
+            .envs(env.iter().copied())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
@@ -68,9 +74,11 @@ impl Server {
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             assert!(!left.is_zero(), "usmd did not start in 30 s");
-            if let Ok(line) = rx.recv_timeout(left) {
-                if line.starts_with("usmd serving") {
-                    break;
+            match rx.recv_timeout(left) {
+                Ok(line) if line.starts_with("usmd serving") => break,
+                Ok(_) | Err(mpsc::RecvTimeoutError::Timeout) => {}
+                Err(mpsc::RecvTimeoutError::Disconnected) => {
+                    panic!("usmd exited before serving: {:?} (its stderr is above)", child.wait())
                 }
             }
         }
@@ -147,6 +155,16 @@ impl Server {
     }
 
     /// Send the process a signal (`TERM`, `STOP`, `CONT`, ...).
+    /// The names of the process's threads.
+    #[cfg(target_os = "linux")]
+    pub fn thread_names(&self) -> Vec<String> {
+        let tasks = std::fs::read_dir(format!("/proc/{}/task", self.child.id())).unwrap();
+        tasks
+            .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+            .map(|n| n.trim().to_owned())
+            .collect()
+    }
+
     pub fn signal(&self, name: &str) {
         let status = Command::new("kill").args([&format!("-{name}"), &self.child.id().to_string()]).status().unwrap();
         assert!(status.success(), "kill -{name}: {status}");

@@ -534,3 +534,30 @@ fn metrics_report_every_simulation_and_the_workers() {
     // Stepping two paper cases takes well under a core, but it takes some time.
     assert!(busy > 0.0 && busy < uptime, "workers busy {busy} s in {uptime} s");
 }
+
+/// usmd hands Zenoh's rx, acc and net runtimes over to its app runtime
+/// (`usm_proto::runtime`) unless the environment sets `ZENOH_RUNTIME`, which then wins.
+#[cfg(target_os = "linux")]
+#[test]
+fn usmd_runs_the_recommended_zenoh_runtimes_unless_the_environment_says_otherwise() {
+    // With a client connected and a state received, so that every runtime the link uses
+    // has started.
+    let threads_serving = |server: &Server| -> Vec<String> {
+        let z = client(&[&server.zenoh]);
+        let id = server.create(&scenario_text("paper-case-1.json"));
+        Sub::<v1::State>::new(&z, &usm_proto::keys::state(&id)).next(T);
+        server.thread_names()
+    };
+    let zenoh_own = |names: &[String], runtime: &str| names.iter().any(|n| n.starts_with(&format!("{runtime}-")));
+
+    let names = threads_serving(&Server::start("rt_recommended", &[]));
+    assert!(names.iter().any(|n| n == "app-1") && names.iter().any(|n| n == "tx-0"), "{names:?}");
+    for handed_over in ["rx", "acc", "net"] {
+        assert!(!zenoh_own(&names, handed_over), "{handed_over}: {names:?}");
+    }
+
+    let names = threads_serving(&Server::start_with_env("rt_stock", &[], &[("ZENOH_RUNTIME", "()")]));
+    for own in ["rx", "acc", "net", "tx", "app"] {
+        assert!(zenoh_own(&names, own), "{own}: {names:?}");
+    }
+}
