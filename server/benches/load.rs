@@ -14,6 +14,8 @@
 //! in rare bursts, so a longer window estimates their rate better).
 //! USM_BENCH_TIMELINE=1: also print when in the window the late steps fell.
 //! USM_BENCH_PERCENTILES=1: also print more latency percentiles (p90 ... max).
+//! USM_BENCH_PHASES=1: also print the median latency by the time of creation modulo 4 ms (the
+//! kernel's tick here) and 1 ms, and the spread of the simulations' median latencies.
 //! USM_BENCH_FREEZE_MS=M: stop usmd (SIGSTOP, SIGCONT) for M ms every 10 s of the window
 //! (the first 5 s in), which emulates the VM's pauses (measured here: 25-100 ms of both vCPUs
 //! at once every minute or two) and measures how fast the scheduler catches up after one.
@@ -35,6 +37,64 @@ use std::time::{Duration, Instant};
 use usm_proto::v1;
 use usm_proto::Message;
 use zenoh::Wait;
+
+/// One state received by the subscriber.
+#[derive(Debug, Clone, Copy)]
+struct Received {
+    /// The number in the simulation's id (`bench-17`: 17).
+    sim: u32,
+    /// Its `publish_time_ns` and the subscriber's clock at the callback [ns since the epoch].
+    created_ns: i64,
+    received_ns: i64,
+}
+
+impl Received {
+    fn latency_ns(&self) -> i64 {
+        self.received_ns - self.created_ns
+    }
+}
+
+/// Most states kept for the latency figures (1.5 GB).
+const MAX_RECEIVED: usize = 1 << 26;
+
+fn median_us(v: &mut [i64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mid = v.len() / 2;
+    *v.select_nth_unstable(mid).1 as f64 / 1000.0
+}
+
+/// Whether the latency depends on when in the kernel's 4 ms tick (HZ = 250 here) or in the
+/// millisecond a state was made, and how far the simulations' own medians spread: a
+/// simulation's states are made at a fixed phase of both (50 Hz), so a phase effect shows as
+/// simulations that are always slow.
+fn print_phases(received: &[Received]) {
+    for (period_ns, name) in [(4_000_000i64, "4 ms"), (1_000_000, "1 ms")] {
+        let mut bins: Vec<Vec<i64>> = vec![Vec::new(); 8];
+        for r in received {
+            let phase = r.created_ns.rem_euclid(period_ns);
+            bins[(phase * 8 / period_ns) as usize].push(r.latency_ns());
+        }
+        let medians: Vec<String> = bins.iter_mut().map(|b| format!("{:.0}", median_us(b))).collect();
+        println!("median latency [us] by creation time mod {name}, in eighths: {}", medians.join(" "));
+    }
+    let mut per_sim: std::collections::BTreeMap<u32, Vec<i64>> = std::collections::BTreeMap::new();
+    for r in received {
+        per_sim.entry(r.sim).or_default().push(r.latency_ns());
+    }
+    let mut medians: Vec<f64> = per_sim.values_mut().map(|v| median_us(v)).collect();
+    medians.sort_by(f64::total_cmp);
+    if let (Some(lo), Some(hi)) = (medians.first(), medians.last()) {
+        let q = |p: f64| medians[((medians.len() - 1) as f64 * p) as usize];
+        println!(
+            "simulations' median latencies [us]: min {lo:.0}, p25 {:.0}, p50 {:.0}, p75 {:.0}, max {hi:.0}",
+            q(0.25),
+            q(0.5),
+            q(0.75)
+        );
+    }
+}
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
@@ -134,7 +194,8 @@ fn run(n: usize, subscribe: bool) -> Figures {
     c.insert_json5("connect/endpoints", &format!("[\"{zenoh}\"]")).unwrap();
     let z = zenoh::open(c).wait().unwrap();
     let count = Arc::new(AtomicU64::new(0));
-    let latencies: Arc<Mutex<Vec<i64>>> = Arc::new(Mutex::new(Vec::with_capacity(1 << 20)));
+    // Every state of the window (25,000/s at 500 simulations: 180 MB for 300 s), up to a bound.
+    let latencies: Arc<Mutex<Vec<Received>>> = Arc::new(Mutex::new(Vec::with_capacity(1 << 20)));
     let (cnt, lat) = (count.clone(), latencies.clone());
     let key = if subscribe { "usm/v1/sims/*/state" } else { "usm/v1/nobody/listens/here" };
     let _sub = z
@@ -144,8 +205,9 @@ fn run(n: usize, subscribe: bool) -> Figures {
             if let Ok(m) = v1::State::decode(&*s.payload().to_bytes()) {
                 cnt.fetch_add(1, Ordering::Relaxed);
                 if let Ok(mut l) = lat.try_lock() {
-                    if l.len() < (1 << 20) {
-                        l.push(now - m.publish_time_ns);
+                    if l.len() < MAX_RECEIVED {
+                        let sim = m.sim_id.rsplit('-').next().and_then(|n| n.parse().ok()).unwrap_or(0);
+                        l.push(Received { sim, created_ns: m.publish_time_ns, received_ns: now });
                     }
                 }
             }
@@ -235,7 +297,11 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
     let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
     let _ = child.wait();
-    let mut l = latencies.lock().unwrap().clone();
+    let states = std::mem::take(&mut *latencies.lock().unwrap());
+    if std::env::var("USM_BENCH_PHASES").is_ok_and(|v| v == "1") {
+        print_phases(&states);
+    }
+    let mut l: Vec<i64> = states.iter().map(Received::latency_ns).collect();
     l.sort_unstable();
     let pct = |p: f64| if l.is_empty() { f64::NAN } else { l[((l.len() - 1) as f64 * p) as usize] as f64 / 1000.0 };
     if std::env::var("USM_BENCH_PERCENTILES").is_ok_and(|v| v == "1") {
