@@ -7,7 +7,8 @@
 //! client's process with the same `usm-core` code the server runs.
 //!
 //! A process that receives many states should call [`use_recommended_zenoh_runtime`] first
-//! thing in `main` (three Zenoh threads instead of six, one wake-up per batch received instead of two).
+//! thing in `main` (three Zenoh threads instead of six, one wake-up per batch received
+//! instead of two).
 //!
 //! ```no_run
 //! # async fn demo() -> Result<(), usm_client::ClientError> {

@@ -21,15 +21,13 @@ pub const RECOMMENDED_ZENOH_RUNTIME: &str =
     "(rx: (handover: app), net: (handover: app), acc: (handover: app), app: (worker_threads: 2))";
 
 /// Set `ZENOH_RUNTIME` to [`RECOMMENDED_ZENOH_RUNTIME`] unless it is set already (a user's
-/// own choice wins; `ZENOH_RUNTIME='()'` gives Zenoh's defaults). Returns whether it did.
+/// own choice wins; `ZENOH_RUNTIME='()'` gives Zenoh's defaults).
 ///
 /// Call it first thing in `main`, before any thread starts and before any Zenoh call: Zenoh
 /// reads the variable once, and changing the environment while other threads read it is
 /// not safe.
-pub fn use_recommended_zenoh_runtime() -> bool {
-    if std::env::var_os("ZENOH_RUNTIME").is_some() {
-        return false;
+pub fn use_recommended_zenoh_runtime() {
+    if std::env::var_os("ZENOH_RUNTIME").is_none() {
+        std::env::set_var("ZENOH_RUNTIME", RECOMMENDED_ZENOH_RUNTIME);
     }
-    std::env::set_var("ZENOH_RUNTIME", RECOMMENDED_ZENOH_RUNTIME);
-    true
 }

@@ -54,7 +54,7 @@ impl Received {
     }
 }
 
-/// Most states kept for the latency figures (1.5 GB).
+/// Most states kept for the latency figures (24 bytes each: 1.6 GB).
 const MAX_RECEIVED: usize = 1 << 26;
 
 fn median_us(v: &mut [i64]) -> f64 {

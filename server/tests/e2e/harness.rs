@@ -154,7 +154,6 @@ impl Server {
         v
     }
 
-    /// Send the process a signal (`TERM`, `STOP`, `CONT`, ...).
     /// The names of the process's threads.
     #[cfg(target_os = "linux")]
     pub fn thread_names(&self) -> Vec<String> {
@@ -165,6 +164,7 @@ impl Server {
             .collect()
     }
 
+    /// Send the process a signal (`TERM`, `STOP`, `CONT`, ...).
     pub fn signal(&self, name: &str) {
         let status = Command::new("kill").args([&format!("-{name}"), &self.child.id().to_string()]).status().unwrap();
         assert!(status.success(), "kill -{name}: {status}");
