@@ -410,8 +410,7 @@ impl Hosted {
 
     /// The actuation of the next step in `wrench` and `direct` modes.
     fn client_actuation(&mut self, now: Instant) -> (Actuation, Option<v1::Event>) {
-        let model = self.sim.model().clone();
-        let (r, nj) = (model.effector_count(), model.joint_count());
+        let (r, nj) = (self.sim.model().effector_count(), self.sim.model().joint_count());
         let silent = !self.driven && self.last_command.is_none_or(|t| now.duration_since(t) > self.watchdog);
         // Lockstep runs on commands: a quiet client is not a fault there.
         let watchdog_applies = self.clock != ClockMode::Lockstep;
@@ -446,11 +445,13 @@ impl Hosted {
                 event,
             );
         }
+        // Borrowed only from here on: the watchdog above needs `&mut self`.
+        let model = self.sim.model();
         let actuation = match self.mode {
             RunMode::Direct => Actuation {
                 effector_forces_n: {
                     let mut f = self.effectors.clone().unwrap_or_else(|| vec![0.0; r]);
-                    usm_core::control::saturate(&model, &mut f);
+                    usm_core::control::saturate(model, &mut f);
                     f
                 },
                 joints: match &self.joints {
@@ -463,18 +464,19 @@ impl Hosted {
                 // Allocation (27), (32) of the client's wrench; joint law (33) from the
                 // scenario's guidance, as the server-side stack would run it.
                 let s = self.sim.state();
-                self.frames.update(&model, &s.psi, s.p_cm, &s.psi_dot, s.p_cm_dot);
+                self.frames.update(model, &s.psi, s.p_cm, &s.psi_dot, s.p_cm_dot);
                 self.t_matrix.resize(3 * r, 0.0);
-                allocation_matrix(&model, &s.psi, &self.frames, s.p_cm, &mut self.t_matrix);
-                let weights = self
-                    .scenario
-                    .control
-                    .allocation
-                    .as_ref()
-                    .and_then(|a| a.weights.clone())
-                    .unwrap_or_else(|| vec![1.0; r]);
+                allocation_matrix(model, &s.psi, &self.frames, s.p_cm, &mut self.t_matrix);
+                let unit;
+                let weights = match self.scenario.control.allocation.as_ref().and_then(|a| a.weights.as_deref()) {
+                    Some(w) => w,
+                    None => {
+                        unit = vec![1.0; r];
+                        &unit
+                    }
+                };
                 let tau = self.wrench.unwrap_or([0.0; 3]);
-                let a = allocate(&model, &self.t_matrix, &weights, tau);
+                let a = allocate(model, &self.t_matrix, weights, tau);
                 let c = self.sim.control();
                 let gain = self.scenario.control.joint_heading_gain.unwrap_or(0.0);
                 let q = if gain != 0.0 {
