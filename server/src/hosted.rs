@@ -117,6 +117,9 @@ pub struct Hosted {
     initial: State,
     frames: LinkFrames,
     t_matrix: Vec<f64>,
+    /// The allocation weights of `wrench` mode: the scenario's, else 1 for every effector
+    /// (the default of the server-side stack, `usm_core::control`).
+    allocation_weights: Vec<f64>,
     /// Client commands, held until replaced.
     effectors: Option<Vec<f64>>,
     joints: Option<JointHold>,
@@ -159,6 +162,12 @@ impl Hosted {
         let n = sim.model().link_count();
         let initial = sim.state().clone();
         let applied = sim.control().actuation.clone();
+        let allocation_weights = scenario
+            .control
+            .allocation
+            .as_ref()
+            .and_then(|a| a.weights.clone())
+            .unwrap_or_else(|| vec![1.0; sim.model().effector_count()]);
         Ok(Self {
             id,
             mode: scenario.mode.unwrap_or_default(),
@@ -172,6 +181,7 @@ impl Hosted {
             initial,
             frames: LinkFrames::with_links(n),
             t_matrix: Vec::new(),
+            allocation_weights,
             effectors: None,
             joints: None,
             wrench: None,
@@ -467,16 +477,8 @@ impl Hosted {
                 self.frames.update(model, &s.psi, s.p_cm, &s.psi_dot, s.p_cm_dot);
                 self.t_matrix.resize(3 * r, 0.0);
                 allocation_matrix(model, &s.psi, &self.frames, s.p_cm, &mut self.t_matrix);
-                let unit;
-                let weights = match self.scenario.control.allocation.as_ref().and_then(|a| a.weights.as_deref()) {
-                    Some(w) => w,
-                    None => {
-                        unit = vec![1.0; r];
-                        &unit
-                    }
-                };
                 let tau = self.wrench.unwrap_or([0.0; 3]);
-                let a = allocate(model, &self.t_matrix, weights, tau);
+                let a = allocate(model, &self.t_matrix, &self.allocation_weights, tau);
                 let c = self.sim.control();
                 let gain = self.scenario.control.joint_heading_gain.unwrap_or(0.0);
                 let q = if gain != 0.0 {
