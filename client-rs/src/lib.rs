@@ -158,11 +158,10 @@ impl Client {
         })
     }
 
-    /// Connect with a full Zenoh configuration (TLS, access control, a router, ...), used as
-    /// it is.
     /// Connect with a Zenoh config file (json5) as it is: TLS, credentials, a router,
-    /// scouting; `endpoints`, when not empty, replace its `connect/endpoints`. TLS needs this
-    /// crate's `zenoh-tls` feature.
+    /// scouting, the LowLatency transport (`client-rs/zenoh-lowlatency-client.example.json5`);
+    /// `endpoints`, when not empty, replace its `connect/endpoints`. TLS needs this crate's
+    /// `zenoh-tls` feature.
     pub async fn connect_with_config_file(path: &std::path::Path, endpoints: &[&str]) -> Result<Self, ClientError> {
         let config_err = |reason: String| ClientError::Config {
             path: path.display().to_string(),
@@ -176,6 +175,8 @@ impl Client {
         Self::connect_with_config(c).await
     }
 
+    /// Connect with a full Zenoh configuration (TLS, access control, a router, ...), used as
+    /// it is.
     pub async fn connect_with_config(config: zenoh::Config) -> Result<Self, ClientError> {
         let endpoints: Vec<String> =
             config.get_json("connect/endpoints").ok().and_then(|j| serde_json::from_str(&j).ok()).unwrap_or_default();

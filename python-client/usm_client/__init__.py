@@ -14,6 +14,7 @@ router) and its REST API, and reads recordings (MCAP) into numpy arrays.
 from __future__ import annotations
 
 import json
+import os
 import queue
 import threading
 import urllib.error
@@ -86,24 +87,38 @@ class Client:
     """A connection to one or more ``usmd`` servers.
 
     Args:
-        connect: Zenoh endpoints of servers (``tcp/127.0.0.1:7447``).
+        connect: Zenoh endpoints of servers (default ``tcp/127.0.0.1:7447``, or with
+            ``zenoh_config`` the file's endpoints, which ``connect`` replaces when given).
         http: base URL of a server's REST API, for :meth:`create` and :meth:`delete`.
         timeout: seconds that queries wait for replies.
+        zenoh_config: a Zenoh json5 config file used as it is (TLS, credentials, a router,
+            the LowLatency transport of ``client-rs/zenoh-lowlatency-client.example.json5``).
 
     Raises:
-        ClientError: when no endpoint can be reached (the message names them).
+        ClientError: when no endpoint can be reached (the message names them), or the config
+            file cannot be read (the message names the file).
     """
 
-    def __init__(self, connect: Sequence[str] = ("tcp/127.0.0.1:7447",), http: str = "http://127.0.0.1:8080",
-                 timeout: float = 5.0):
-        self.endpoints = list(connect)
+    def __init__(self, connect: Sequence[str] | None = None, http: str = "http://127.0.0.1:8080",
+                 timeout: float = 5.0, zenoh_config: str | os.PathLike | None = None):
         self.http = http.rstrip("/")
         self.timeout = timeout
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("connect/endpoints", json.dumps(self.endpoints))
-        conf.insert_json5("connect/timeout_ms", "3000")
+        if zenoh_config is None:
+            self.endpoints = list(connect) if connect is not None else ["tcp/127.0.0.1:7447"]
+            conf = zenoh.Config()
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("scouting/multicast/enabled", "false")
+            conf.insert_json5("connect/endpoints", json.dumps(self.endpoints))
+            conf.insert_json5("connect/timeout_ms", "3000")
+        else:
+            try:
+                conf = zenoh.Config.from_file(os.fspath(zenoh_config))
+                if connect is not None:
+                    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+                self.endpoints = json.loads(conf.get_json("connect/endpoints"))
+            except Exception as e:  # zenoh raises its own ZError
+                reason = str(e).split(" at /")[0]  # zenoh appends its source location
+                raise ClientError(f"zenoh config {os.fspath(zenoh_config)}: {reason}") from e
         try:
             self.session = zenoh.open(conf)
         except Exception as e:  # zenoh raises its own ZError

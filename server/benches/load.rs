@@ -10,6 +10,10 @@
 //! which shows the server's own capacity without the subscriber's CPU on the same 2 cores.
 //! USM_BENCH_USMD=PATH: run that usmd binary instead of this build's (A/B comparisons).
 //! USM_BENCH_ZENOH_CONFIG=FILE: passed to usmd as --zenoh-config.
+//! USM_BENCH_LOWLATENCY=1: Zenoh's LowLatency transport (QoS off) for usmd (through a config
+//! file written here, unless USM_BENCH_ZENOH_CONFIG is given) and for the subscriber; each put
+//! is written to the socket by the thread that puts, with no transmit thread and no dropping
+//! (BENCHMARKS.md has what that costs when a subscriber stops reading).
 //! USM_BENCH_SECONDS=S: measure over S seconds after the warm-up (default 10; late steps come
 //! in rare bursts, so a longer window estimates their rate better).
 //! USM_BENCH_TIMELINE=1: also print when in the window the late steps fell.
@@ -153,16 +157,34 @@ fn cpu_latency_us() -> Option<String> {
     }
 }
 
+/// usmd's Zenoh config for `USM_BENCH_LOWLATENCY=1`: its defaults (peer, no multicast
+/// scouting; the bench gives the endpoints) with the LowLatency transport, which needs QoS off.
+const LOWLATENCY_JSON5: &str = r#"{
+  mode: "peer",
+  scouting: { multicast: { enabled: false } },
+  transport: { unicast: { lowlatency: true, qos: { enabled: false } } },
+}
+"#;
+
+fn lowlatency() -> bool {
+    std::env::var("USM_BENCH_LOWLATENCY").is_ok_and(|v| v == "1")
+}
+
 fn run(n: usize, subscribe: bool) -> Figures {
     let http_port = free_port();
     let zenoh = format!("tcp/127.0.0.1:{}", free_port());
     let usmd = std::env::var("USM_BENCH_USMD").unwrap_or_else(|_| env!("CARGO_BIN_EXE_usmd").to_owned());
+    let written = (lowlatency() && std::env::var_os("USM_BENCH_ZENOH_CONFIG").is_none()).then(|| {
+        let path = std::env::temp_dir().join(format!("usm-bench-lowlatency-{}.json5", std::process::id()));
+        std::fs::write(&path, LOWLATENCY_JSON5).unwrap();
+        path
+    });
+    let zenoh_config =
+        std::env::var("USM_BENCH_ZENOH_CONFIG").ok().or_else(|| written.as_ref().map(|p| p.display().to_string()));
     let mut child = Command::new(usmd)
         .args(["serve", "--http", &format!("127.0.0.1:{http_port}"), "--zenoh-listen", &zenoh, "--server-id", "bench"])
         .args(["--max-sims", "5000"])
-        .args(
-            std::env::var("USM_BENCH_ZENOH_CONFIG").map(|f| vec!["--zenoh-config".to_string(), f]).unwrap_or_default(),
-        )
+        .args(zenoh_config.map(|f| vec!["--zenoh-config".to_string(), f]).unwrap_or_default())
         .args(cpu_latency_us().map(|us| vec!["--cpu-latency-us".to_string(), us]).unwrap_or_default())
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
@@ -172,7 +194,12 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(30) {
         match lines.next() {
-            Some(Ok(l)) if l.starts_with("usmd serving") => break,
+            Some(Ok(l)) if l.starts_with("usmd serving") => {
+                if let Some(p) = &written {
+                    let _ = std::fs::remove_file(p);
+                }
+                break;
+            }
             Some(_) => {}
             None => panic!(
                 "usmd exited before serving (its stderr says why; without root use USM_BENCH_CPU_LATENCY_US=off)"
@@ -192,6 +219,10 @@ fn run(n: usize, subscribe: bool) -> Figures {
     c.insert_json5("mode", "\"client\"").unwrap();
     c.insert_json5("scouting/multicast/enabled", "false").unwrap();
     c.insert_json5("connect/endpoints", &format!("[\"{zenoh}\"]")).unwrap();
+    if lowlatency() {
+        c.insert_json5("transport/unicast/lowlatency", "true").unwrap();
+        c.insert_json5("transport/unicast/qos/enabled", "false").unwrap();
+    }
     let z = zenoh::open(c).wait().unwrap();
     let count = Arc::new(AtomicU64::new(0));
     // Every state of the window (25,000/s at 500 simulations: 180 MB for 300 s), up to a bound.
@@ -349,8 +380,9 @@ fn main() {
     };
     let subscribe = std::env::var("USM_BENCH_SUBSCRIBE").map_or(true, |v| v != "0");
     println!(
-        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state; a subscriber to all states in this process: {subscribe}; usmd --cpu-latency-us: {}; measured over {:.0} s after a 4 s warm-up",
+        "machine: {} cores; each sim: paper case 1, 100 Hz steps, 50 Hz state; a subscriber to all states in this process: {subscribe}; Zenoh transport: {}; usmd --cpu-latency-us: {}; measured over {:.0} s after a 4 s warm-up",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
+        if lowlatency() { "lowlatency" } else { "universal" },
         cpu_latency_us().unwrap_or_else(|| "off".to_owned()),
         measured_window().as_secs_f64()
     );

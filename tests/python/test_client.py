@@ -4,6 +4,7 @@ Run by tests/run_all.sh. Loopback only, ports chosen here, every wait bounded.
 """
 
 import csv
+import itertools
 import sys
 import json
 import pathlib
@@ -70,6 +71,24 @@ def test_discovery_state_commands_and_control(client):
     assert client.resume(live).status == pb.SIM_STATUS_RUNNING
     client.delete(live)
     client.delete(sim)
+
+
+def test_a_zenoh_config_file_such_as_the_lowlatency_one(tmp_path):
+    server = Server(tmp_path, ("--zenoh-config", str(ROOT / "server" / "zenoh-lowlatency.example.json5")))
+    try:
+        config = ROOT / "client-rs" / "zenoh-lowlatency-client.example.json5"
+        with Client(connect=[server.zenoh], http=server.http, zenoh_config=config, timeout=5.0) as c:
+            assert c.endpoints == [server.zenoh]  # the file's endpoint replaced
+            sim = c.create(scenario())
+            steps = [s.step for s in itertools.islice(c.states(sim, timeout=10), 5)]
+            assert steps == sorted(steps) and len(set(steps)) == 5
+            info = c.pause(sim)
+            assert c.step(sim, 3).step == info.step + 3
+            c.delete(sim)
+    finally:
+        server.stop(15)
+    with pytest.raises(ClientError, match="no-such-file.json5"):
+        Client(zenoh_config=tmp_path / "no-such-file.json5")
 
 
 def test_bad_use_gets_clear_errors(client):

@@ -28,12 +28,12 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, record_dir: pathlib.Path):
+    def __init__(self, record_dir: pathlib.Path, extra: tuple[str, ...] = ()):
         self.http = f"http://127.0.0.1:{free_port()}"
         self.zenoh = zenoh = f"tcp/127.0.0.1:{free_port()}"
         self.proc = subprocess.Popen(
             [USMD, "serve", "--http", self.http.removeprefix("http://"), "--zenoh-listen", zenoh,
-             "--record-dir", str(record_dir)],
+             "--record-dir", str(record_dir), *extra],
             stdout=subprocess.PIPE, env={**os.environ, "RUST_LOG": "warn"}, text=True,
         )
         deadline = time.monotonic() + 30

@@ -311,3 +311,55 @@ fn the_client_connects_with_a_zenoh_config_file() {
     });
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The shipped LowLatency configs (`server/zenoh-lowlatency.example.json5` for usmd, the
+/// client's in `client-rs/`): they parse, the two sides negotiate Zenoh's LowLatency transport
+/// (usmd's log says so), and the whole interface works over it (liveliness, the info and
+/// control queryables, commands, state: a lockstep remote run); a client with Zenoh's default
+/// transport still gets served beside it.
+#[test]
+fn the_shipped_lowlatency_configs_carry_the_whole_interface() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let log_path = std::env::temp_dir().join(format!("usmd-lowlatency-{}.log", std::process::id()));
+    let log = std::fs::File::create(&log_path).unwrap();
+    let server_config = root.join("server/zenoh-lowlatency.example.json5");
+    let server = Server::start_with_stderr(
+        "lowlat",
+        &["--zenoh-config", server_config.to_str().unwrap()],
+        &[("RUST_LOG", "warn,zenoh_transport::unicast::manager=debug")],
+        log.into(),
+    );
+    let client_config = root.join("client-rs/zenoh-lowlatency-client.example.json5");
+    rt().block_on(async {
+        let client =
+            Client::connect_with_config_file(&client_config, &[&server.zenoh]).await.unwrap().with_http(&server.http);
+        let id = client
+            .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
+            .await
+            .unwrap()
+            .id;
+        let t0 = Instant::now();
+        while !client.list_sims().await.unwrap().contains(&id) {
+            assert!(t0.elapsed() < Duration::from_secs(10), "sim {id} not seen over the LowLatency transport");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        assert!(client.list_servers().await.unwrap().contains(&"lowlat".to_owned()));
+        assert_eq!(client.info(&id).await.unwrap().links, 16);
+        let report = remote::run(&client, &id, 200, true).await.unwrap();
+        assert_eq!(report.steps, 200);
+        let (first, last) = (&report.states[0], report.states.last().unwrap());
+        assert!(
+            last.cross_track.abs() < first.cross_track.abs() - 0.01,
+            "{} -> {}",
+            first.cross_track,
+            last.cross_track
+        );
+
+        let ordinary = Client::connect(&[&server.zenoh]).await.unwrap();
+        assert_eq!(ordinary.pause(&id).await.unwrap().step, 200);
+        client.delete(&id).await.unwrap();
+    });
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    let _ = std::fs::remove_file(&log_path);
+    assert!(log.contains("Will use LowLatency transport"), "usmd did not negotiate LowLatency; its log:\n{log}");
+}

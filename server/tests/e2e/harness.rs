@@ -42,6 +42,11 @@ impl Server {
     }
 
     pub fn start_with_env(server_id: &str, extra: &[&str], env: &[(&str, &str)]) -> Self {
+        Self::start_with_stderr(server_id, extra, env, Stdio::inherit())
+    }
+
+    /// As `start_with_env`, with usmd's stderr (its log) going to `stderr`, e.g. a file.
+    pub fn start_with_stderr(server_id: &str, extra: &[&str], env: &[(&str, &str)], stderr: Stdio) -> Self {
         let http_port = free_port();
         let zenoh_port = free_port();
         let zenoh = format!("tcp/127.0.0.1:{zenoh_port}");
@@ -60,7 +65,7 @@ impl Server {
             .env_remove("ZENOH_RUNTIME")
             .envs(env.iter().copied())
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(stderr)
             .spawn()
             .unwrap();
         let stdout = child.stdout.take().unwrap();
@@ -78,7 +83,7 @@ impl Server {
                 Ok(line) if line.starts_with("usmd serving") => break,
                 Ok(_) | Err(mpsc::RecvTimeoutError::Timeout) => {}
                 Err(mpsc::RecvTimeoutError::Disconnected) => {
-                    panic!("usmd exited before serving: {:?} (its stderr is above)", child.wait())
+                    panic!("usmd exited before serving: {:?} (its stderr says why)", child.wait())
                 }
             }
         }
