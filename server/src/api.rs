@@ -787,6 +787,13 @@ async fn metrics(State(st): State<ApiState>) -> Response {
     for (i, w) in workers.iter().enumerate() {
         let _ = writeln!(out, "usm_worker_sims{{worker=\"{i}\"}} {}", w.sims);
     }
+    let _ = writeln!(
+        out,
+        "# HELP usm_worker_stuck_seconds How long a scheduler worker has been inside its current step and publication (microseconds normally; seconds mean a Zenoh put that cannot go out).\n# TYPE usm_worker_stuck_seconds gauge"
+    );
+    for (i, w) in workers.iter().enumerate() {
+        let _ = writeln!(out, "usm_worker_stuck_seconds{{worker=\"{i}\"}} {}", w.stuck.as_secs_f64());
+    }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }
 

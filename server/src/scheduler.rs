@@ -113,6 +113,37 @@ struct Worker {
     tx: Sender<Msg>,
     load: Arc<AtomicUsize>,
     busy_ns: Arc<AtomicU64>,
+    inside: Arc<Inside>,
+}
+
+/// Since when a thread has been inside one step or publication, for [`Scheduler::stuck`]:
+/// nanoseconds after the scheduler's epoch plus one, 0 when it is between two.
+#[derive(Debug)]
+struct Inside {
+    epoch: Instant,
+    since: AtomicU64,
+}
+
+impl Inside {
+    fn new(epoch: Instant) -> Self {
+        Self { epoch, since: AtomicU64::new(0) }
+    }
+
+    fn enter(&self) {
+        let ns = u64::try_from(self.epoch.elapsed().as_nanos()).unwrap_or(u64::MAX - 1);
+        self.since.store(ns + 1, Ordering::Relaxed);
+    }
+
+    fn leave(&self) {
+        self.since.store(0, Ordering::Relaxed);
+    }
+
+    fn for_how_long(&self) -> Duration {
+        match self.since.load(Ordering::Relaxed) {
+            0 => Duration::ZERO,
+            since => self.epoch.elapsed().saturating_sub(Duration::from_nanos(since - 1)),
+        }
+    }
 }
 
 /// What a worker has done so far (the metrics endpoint's figures).
@@ -124,6 +155,8 @@ pub struct WorkerStats {
     /// Wall time spent stepping and publishing since the server started [ns]: its rate is
     /// the worker's utilisation, the headroom left before steps get late.
     pub busy_ns: u64,
+    /// How long it has been inside its current step and publication (zero between two).
+    pub stuck: Duration,
 }
 
 /// Handle to the worker pool.
@@ -132,20 +165,26 @@ pub struct Scheduler {
     workers: Vec<Worker>,
     threads: Mutex<Vec<JoinHandle<()>>>,
     publisher: Mutex<Option<JoinHandle<()>>>,
+    publisher_inside: Arc<Inside>,
     stopping: Arc<AtomicBool>,
 }
 
 impl Scheduler {
     pub fn new(workers: usize, pacing: Pacing) -> std::io::Result<Self> {
         let stopping = Arc::new(AtomicBool::new(false));
+        let epoch = Instant::now();
         let mut ws = Vec::new();
         let mut threads = Vec::new();
         let (publish_tx, publish_rx) = channel::<Vec<Arc<Entry>>>();
+        let publisher_inside = Arc::new(Inside::new(epoch));
+        let inside = publisher_inside.clone();
         let publisher = std::thread::Builder::new().name("usm-publisher".into()).spawn(move || {
             // Ends when every worker has gone (their senders dropped).
             while let Ok(entries) = publish_rx.recv() {
                 for e in entries {
+                    inside.enter();
                     e.flush();
+                    inside.leave();
                 }
             }
         })?;
@@ -157,21 +196,46 @@ impl Scheduler {
             let busy = busy_ns.clone();
             let stop = stopping.clone();
             let out = publish_tx.clone();
+            let inside = Arc::new(Inside::new(epoch));
+            let ins = inside.clone();
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("usm-worker-{i}"))
-                    .spawn(move || run_worker(rx, out, l, busy, stop, pacing))?,
+                    .spawn(move || run_worker(rx, out, l, busy, &ins, stop, pacing))?,
             );
-            ws.push(Worker { tx, load, busy_ns });
+            ws.push(Worker { tx, load, busy_ns, inside });
         }
-        Ok(Self { workers: ws, threads: Mutex::new(threads), publisher: Mutex::new(Some(publisher)), stopping })
+        Ok(Self {
+            workers: ws,
+            threads: Mutex::new(threads),
+            publisher: Mutex::new(Some(publisher)),
+            publisher_inside,
+            stopping,
+        })
     }
 
     /// Per worker, in order.
     pub fn stats(&self) -> Vec<WorkerStats> {
         self.workers
             .iter()
-            .map(|w| WorkerStats { sims: w.load.load(Ordering::Relaxed), busy_ns: w.busy_ns.load(Ordering::Relaxed) })
+            .map(|w| WorkerStats {
+                sims: w.load.load(Ordering::Relaxed),
+                busy_ns: w.busy_ns.load(Ordering::Relaxed),
+                stuck: w.inside.for_how_long(),
+            })
+            .collect()
+    }
+
+    /// The threads (workers, then the publisher) that have been inside one step or
+    /// publication for at least `at_least`, with how long. A step takes microseconds; what
+    /// holds a thread for seconds is a Zenoh put that cannot go out, above all with the
+    /// LowLatency transport, where a subscriber that stops reading blocks every put to it.
+    pub fn stuck(&self, at_least: Duration) -> Vec<(String, Duration)> {
+        let workers = self.workers.iter().enumerate().map(|(i, w)| (format!("usm-worker-{i}"), &w.inside));
+        workers
+            .chain(std::iter::once(("usm-publisher".to_owned(), &self.publisher_inside)))
+            .map(|(name, inside)| (name, inside.for_how_long()))
+            .filter(|(_, d)| *d >= at_least && !d.is_zero())
             .collect()
     }
 
@@ -220,6 +284,7 @@ fn run_worker(
     out: Sender<Vec<Arc<Entry>>>,
     load: Arc<AtomicUsize>,
     busy_ns: Arc<AtomicU64>,
+    inside: &Inside,
     stopping: Arc<AtomicBool>,
     pacing: Pacing,
 ) {
@@ -296,6 +361,7 @@ fn run_worker(
             continue;
         }
         let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
+        inside.enter();
         let Ticked { mut next, mut produced, started, mut done, mut late } = tick(&entry, deadline);
         // A late step means a stall (of this worker, of the process or of the whole VM):
         // step the same simulation again at once, while its data is in the caches, until
@@ -327,6 +393,7 @@ fn run_worker(
             }
             burst_outputs += 1;
         }
+        inside.leave();
         let busy = u64::try_from(busy_until.saturating_duration_since(started).as_nanos()).unwrap_or(u64::MAX);
         busy_ns.fetch_add(busy, Ordering::Relaxed);
         match next {

@@ -3,8 +3,9 @@
 //! the current steps, finish every open recording, drop the simulations (their liveliness
 //! tokens go), close Zenoh.
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
@@ -69,9 +70,11 @@ pub async fn run(
             }
         }
     }
+    let watch = tokio::spawn(watch_stuck(registry.clone()));
     let app = router(ApiState { registry: registry.clone(), api_token: config.api_token.clone() });
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await.context("http server")?;
     tracing::info!("shutting down");
+    watch.abort();
     let timeout = Duration::from_secs_f64(config.shutdown_timeout_s);
     let reg = registry.clone();
     tokio::task::spawn_blocking(move || reg.scheduler.stop(timeout)).await.ok();
@@ -85,6 +88,38 @@ pub async fn run(
         tracing::warn!("zenoh session did not close in time");
     }
     Ok(())
+}
+
+/// Warns when a scheduler thread stays inside one step or publication for a second or more
+/// (every simulation it carries is frozen meanwhile, and no late step is counted until it
+/// goes on), and says when it goes on.
+async fn watch_stuck(registry: Arc<Registry>) {
+    const STUCK: Duration = Duration::from_secs(1);
+    // Thread name -> when it got stuck.
+    let mut warned: BTreeMap<String, Instant> = BTreeMap::new();
+    let mut every = tokio::time::interval(Duration::from_millis(250));
+    loop {
+        every.tick().await;
+        let stuck = registry.scheduler.stuck(STUCK);
+        for (thread, d) in &stuck {
+            if !warned.contains_key(thread) {
+                warned.insert(thread.clone(), Instant::now() - *d);
+                tracing::warn!(
+                    thread = %thread,
+                    "stuck for {:.1} s in one step or publication, its simulations frozen: a Zenoh put \
+                     that cannot go out (with the LowLatency transport, a subscriber that does not read)",
+                    d.as_secs_f64()
+                );
+            }
+        }
+        warned.retain(|thread, since| {
+            let still = stuck.iter().any(|(t, _)| t == thread);
+            if !still {
+                tracing::warn!(thread = %thread, "went on after {:.1} s stuck", since.elapsed().as_secs_f64());
+            }
+            still
+        });
+    }
 }
 
 /// Resolves on SIGINT or SIGTERM.

@@ -533,6 +533,78 @@ fn metrics_report_every_simulation_and_the_workers() {
     let uptime = get("usm_uptime_seconds");
     // Stepping two paper cases takes well under a core, but it takes some time.
     assert!(busy > 0.0 && busy < uptime, "workers busy {busy} s in {uptime} s");
+    for w in workers {
+        assert!(get(&format!("usm_worker_stuck_seconds{{worker=\"{w}\"}}")) < 0.5, "worker {w} stuck");
+    }
+}
+
+/// The documented cost of Zenoh's LowLatency transport (`server/zenoh-lowlatency.example.json5`):
+/// a subscriber that stops reading blocks usmd's puts to it, and with them the simulations of
+/// the blocked workers. usmd says so (the log and `usm_worker_stuck_seconds`), and everything
+/// goes on once the subscriber reads again.
+#[test]
+fn a_lowlatency_subscriber_that_stops_reading_freezes_the_simulations_and_usmd_says_so() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let log_path = std::env::temp_dir().join(format!("usmd-stuck-{}.log", std::process::id()));
+    let log = std::fs::File::create(&log_path).unwrap();
+    let config = root.join("server/zenoh-lowlatency.example.json5");
+    let server = Server::start_with_stderr(
+        "stuck",
+        &["--zenoh-config", config.to_str().unwrap(), "--workers", "1"],
+        &[("RUST_LOG", "warn")],
+        log.into(),
+    );
+    let ids: Vec<String> = (0..20)
+        .map(|_| server.create(&scenario_with("paper-case-1.json", json!({"rates": {"publish_hz": 100}}))))
+        .collect();
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &serde_json::to_string(&[&server.zenoh]).unwrap()).unwrap();
+    c.insert_json5("transport/unicast/lowlatency", "true").unwrap();
+    c.insert_json5("transport/unicast/qos/enabled", "false").unwrap();
+    // A small receive buffer, so that the stall comes within a second rather than after the
+    // megabytes of loopback buffers fill.
+    c.insert_json5("transport/link/tcp/so_rcvbuf", "4096").unwrap();
+    let z = zenoh::open(c).wait().unwrap();
+    // The callback blocks (Zenoh's reading thread with it) while the gate is shut.
+    let gate = std::sync::Arc::new((std::sync::Mutex::new(true), std::sync::Condvar::new()));
+    let g = gate.clone();
+    let received = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let r = received.clone();
+    let _sub = z
+        .declare_subscriber("usm/v1/sims/*/state")
+        .callback(move |_| {
+            r.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let (shut, cv) = &*g;
+            let mut s = shut.lock().unwrap();
+            while *s {
+                s = cv.wait_timeout(s, Duration::from_secs(20)).unwrap().0;
+            }
+        })
+        .wait()
+        .unwrap();
+    let stuck = |server: &Server| -> f64 {
+        let m = parse_metrics(&server.get_text("/metrics").1);
+        m.get("usm_worker_stuck_seconds{worker=\"0\"}").copied().unwrap_or(0.0)
+    };
+    assert!(eventually(Duration::from_secs(20), || stuck(&server) >= 1.5), "usmd's worker never stuck");
+    let step = |id: &str| server.sim(id)["step"].as_u64().unwrap();
+    let frozen = step(&ids[0]);
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(step(&ids[0]), frozen, "the simulation went on while its worker was stuck");
+
+    let (shut, cv) = &*gate;
+    *shut.lock().unwrap() = false;
+    cv.notify_all();
+    assert!(eventually(Duration::from_secs(10), || stuck(&server) < 0.5), "the worker stays stuck");
+    assert!(eventually(Duration::from_secs(10), || step(&ids[0]) > frozen + 50), "the simulation did not go on");
+    assert!(received.load(std::sync::atomic::Ordering::Relaxed) > 0);
+    let text = std::fs::read_to_string(&log_path).unwrap();
+    let _ = std::fs::remove_file(&log_path);
+    eprintln!("usmd's log:\n{text}");
+    assert!(text.contains("usm-worker-0") && text.contains("stuck for"), "no warning in usmd's log:\n{text}");
+    assert!(text.contains("went on after"), "no all-clear in usmd's log:\n{text}");
 }
 
 /// usmd hands Zenoh's rx, acc and net runtimes over to its app runtime
