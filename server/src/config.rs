@@ -109,12 +109,26 @@ pub struct Limits {
     pub max_links: usize,
     pub max_step_hz: u32,
     pub max_body_bytes: usize,
+    /// The largest state or info message a simulation may have; set when the Zenoh
+    /// transport cannot fragment (LowLatency), not configured directly.
+    pub max_message_bytes: Option<usize>,
 }
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { max_sims: 2000, max_links: 256, max_step_hz: 2000, max_body_bytes: 1 << 20 }
+        Self { max_sims: 2000, max_links: 256, max_step_hz: 2000, max_body_bytes: 1 << 20, max_message_bytes: None }
     }
+}
+
+/// Zenoh's LowLatency transport does not fragment: a message must fit into one batch (64
+/// KiB with Zenoh's headers). Measured with it (BENCHMARKS.md): a 2000-link robot's 64 KB
+/// state closed the link, a 1500-link robot's 49 KB info reply never arrived, and a
+/// 1000-link robot's 33 KB one did; this keeps a margin below all of them.
+pub const LOWLATENCY_MAX_MESSAGE_BYTES: usize = 32 * 1024;
+
+/// Whether a Zenoh config turns the LowLatency transport on.
+pub fn is_lowlatency(c: &zenoh::Config) -> bool {
+    c.get_json("transport/unicast/lowlatency").is_ok_and(|v| v.trim() == "true")
 }
 
 /// Resolved settings.
@@ -179,6 +193,7 @@ impl ServeConfig {
                 max_links: args.max_links.or(file.max_links).unwrap_or(d.max_links),
                 max_step_hz: args.max_step_hz.or(file.max_step_hz).unwrap_or(d.max_step_hz),
                 max_body_bytes: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(d.max_body_bytes),
+                max_message_bytes: None,
             },
             workers,
             server_id,

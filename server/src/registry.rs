@@ -305,6 +305,22 @@ impl Registry {
         let id = format!("{}-{n}", self.server_id);
         let record = scenario.record == Some(true);
         let mut hosted = Hosted::new(id.clone(), scenario)?;
+        if let Some(max) = l.max_message_bytes {
+            let largest = hosted.info(&self.server_id).encoded_len().max(hosted.state_message().encoded_len());
+            if largest > max {
+                return Err(RegistryError::Limit {
+                    what: "message size on Zenoh's LowLatency transport, which does not fragment \
+                           (this simulation's state or info message would be larger; fewer links \
+                           or effectors, or the default transport)",
+                    field: if matches!(hosted.scenario.links, usm_core::scenario::LinksSpec::Uniform(_)) {
+                        "links.count"
+                    } else {
+                        "links"
+                    },
+                    limit: format!("{max} bytes, this simulation {largest}"),
+                });
+            }
+        }
         if record {
             let rec = self.open_recording(&hosted)?;
             hosted.start_recording(rec);

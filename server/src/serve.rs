@@ -36,6 +36,16 @@ pub async fn run(
         None => None,
     };
     let zc = config.zenoh()?;
+    let mut limits = config.limits;
+    if crate::config::is_lowlatency(&zc) {
+        limits.max_message_bytes = Some(crate::config::LOWLATENCY_MAX_MESSAGE_BYTES);
+        tracing::warn!(
+            "Zenoh's LowLatency transport: a client that stops reading stalls the simulations \
+             (usmd warns when a worker is stuck), and no simulation may have a state or info \
+             message over {} bytes (no fragmentation)",
+            crate::config::LOWLATENCY_MAX_MESSAGE_BYTES
+        );
+    }
     let session = zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
     // Idle CPUs that poll keep the caches warm: short bursts, every state published at once.
     let pacing = match (config.pacing, &cpu_latency) {
@@ -47,7 +57,7 @@ pub async fn run(
     let recorder = crate::record::Recorder::start().context("starting the recorder")?;
     let registry = Arc::new(Registry::new(
         config.server_id.clone(),
-        config.limits,
+        limits,
         session.clone(),
         scheduler,
         recorder.clone(),

@@ -325,7 +325,7 @@ fn the_shipped_lowlatency_configs_carry_the_whole_interface() {
     let server_config = root.join("server/zenoh-lowlatency.example.json5");
     let server = Server::start_with_stderr(
         "lowlat",
-        &["--zenoh-config", server_config.to_str().unwrap()],
+        &["--zenoh-config", server_config.to_str().unwrap(), "--max-links", "4096"],
         &[("RUST_LOG", "warn,zenoh_transport::unicast::manager=debug")],
         log.into(),
     );
@@ -359,6 +359,14 @@ fn the_shipped_lowlatency_configs_carry_the_whole_interface() {
         assert_eq!(ordinary.pause(&id).await.unwrap().step, 200);
         client.delete(&id).await.unwrap();
     });
+    // LowLatency does not fragment: a robot whose messages would not fit is refused, by name.
+    let links = json!({"count": 1500, "length": 0.14, "mass": 0.6597, "semi_axes": [0.03, 0.05]});
+    let (status, body) =
+        server.request("POST", "/v1/sims", Some(&scenario_with("paper-case-1.json", json!({"links": links}))));
+    assert_eq!(status, 422, "{body}");
+    assert_eq!(body["field"], "links.count", "{body}");
+    assert!(body["detail"].as_str().unwrap().contains("LowLatency"), "{body}");
+    assert!(body["limit"].as_str().unwrap().contains("32768 bytes"), "{body}");
     let log = std::fs::read_to_string(&log_path).unwrap();
     let _ = std::fs::remove_file(&log_path);
     assert!(log.contains("Will use LowLatency transport"), "usmd did not negotiate LowLatency; its log:\n{log}");
