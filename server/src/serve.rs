@@ -39,10 +39,9 @@ pub async fn run(
     let mut limits = config.limits;
     if crate::config::is_lowlatency(&zc) {
         limits.max_message_bytes = Some(crate::config::LOWLATENCY_MAX_MESSAGE_BYTES);
-        tracing::warn!(
-            "Zenoh's LowLatency transport: a client that stops reading stalls the simulations \
-             (usmd warns when a worker is stuck), and no simulation may have a state or info \
-             message over {} bytes (no fragmentation)",
+        tracing::info!(
+            "Zenoh's LowLatency transport: no simulation may have a state or info message over {} \
+             bytes (no fragmentation); QoS is off",
             crate::config::LOWLATENCY_MAX_MESSAGE_BYTES
         );
     }
@@ -113,11 +112,11 @@ async fn watch_stuck(registry: Arc<Registry>) {
         let stuck = registry.scheduler.stuck(STUCK);
         for (thread, d) in &stuck {
             if !warned.contains_key(thread) {
-                warned.insert(thread.clone(), Instant::now() - *d);
+                warned.insert(thread.clone(), Instant::now().checked_sub(*d).unwrap_or_else(Instant::now));
                 tracing::warn!(
                     thread = %thread,
-                    "stuck for {:.1} s in one step or publication, its simulations frozen: a Zenoh put \
-                     that cannot go out (with the LowLatency transport, a subscriber that does not read)",
+                    "stuck for {:.1} s in one step or publication, its simulations frozen (a Zenoh \
+                     put that cannot go out, or a step that does not end)",
                     d.as_secs_f64()
                 );
             }

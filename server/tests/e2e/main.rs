@@ -538,73 +538,95 @@ fn metrics_report_every_simulation_and_the_workers() {
     }
 }
 
-/// The documented cost of Zenoh's LowLatency transport (`server/zenoh-lowlatency.example.json5`):
-/// a subscriber that stops reading blocks usmd's puts to it, and with them the simulations of
-/// the blocked workers. usmd says so (the log and `usm_worker_stuck_seconds`), and everything
-/// goes on once the subscriber reads again.
+/// Zenoh's LowLatency transport (`server/zenoh-lowlatency.example.json5`) writes each put from
+/// the thread that puts; upstream, a subscriber that stops reading then blocks those puts, and
+/// with them every simulation of the worker. With usm-sim's patch of it
+/// (`vendor/zenoh-transport/USM-PATCH.md`) the states to that subscriber are dropped instead,
+/// as in the default transport: the simulations go on, another subscriber gets every state,
+/// and the stopped one gets the new states when it reads again.
 #[test]
-fn a_lowlatency_subscriber_that_stops_reading_freezes_the_simulations_and_usmd_says_so() {
+fn a_lowlatency_subscriber_that_stops_reading_loses_states_and_stalls_nothing() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let log_path = std::env::temp_dir().join(format!("usmd-stuck-{}.log", std::process::id()));
-    let log = std::fs::File::create(&log_path).unwrap();
     let config = root.join("server/zenoh-lowlatency.example.json5");
-    let server = Server::start_with_stderr(
-        "stuck",
-        &["--zenoh-config", config.to_str().unwrap(), "--workers", "1"],
-        &[("RUST_LOG", "warn")],
-        log.into(),
-    );
+    let server = Server::start("stop", &["--zenoh-config", config.to_str().unwrap(), "--workers", "1"]);
     let ids: Vec<String> = (0..20)
         .map(|_| server.create(&scenario_with("paper-case-1.json", json!({"rates": {"publish_hz": 100}}))))
         .collect();
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"client\"").unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-    c.insert_json5("connect/endpoints", &serde_json::to_string(&[&server.zenoh]).unwrap()).unwrap();
-    c.insert_json5("transport/unicast/lowlatency", "true").unwrap();
-    c.insert_json5("transport/unicast/qos/enabled", "false").unwrap();
-    // A small receive buffer, so that the stall comes within a second rather than after the
-    // megabytes of loopback buffers fill.
-    c.insert_json5("transport/link/tcp/so_rcvbuf", "4096").unwrap();
-    let z = zenoh::open(c).wait().unwrap();
-    // The callback blocks (Zenoh's reading thread with it) while the gate is shut.
+    let lowlatency = |rcvbuf: Option<usize>| {
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", "\"client\"").unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        c.insert_json5("connect/endpoints", &serde_json::to_string(&[&server.zenoh]).unwrap()).unwrap();
+        c.insert_json5("transport/unicast/lowlatency", "true").unwrap();
+        c.insert_json5("transport/unicast/qos/enabled", "false").unwrap();
+        if let Some(bytes) = rcvbuf {
+            // Small, so that the socket fills within a second rather than after megabytes.
+            c.insert_json5("transport/link/tcp/so_rcvbuf", &bytes.to_string()).unwrap();
+        }
+        zenoh::open(c).wait().unwrap()
+    };
+    let stopped = lowlatency(Some(4096));
+    // Its callback blocks (Zenoh's reading thread with it) while the gate is shut.
     let gate = std::sync::Arc::new((std::sync::Mutex::new(true), std::sync::Condvar::new()));
     let g = gate.clone();
-    let received = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let r = received.clone();
-    let _sub = z
+    let (tx, seen) = std::sync::mpsc::channel::<u64>();
+    let first = format!("usm/v1/sims/{}/state", ids[0]);
+    let f = first.clone();
+    let entered = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let e = entered.clone();
+    let _sub = stopped
         .declare_subscriber("usm/v1/sims/*/state")
-        .callback(move |_| {
-            r.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        .callback(move |s| {
+            e.store(true, std::sync::atomic::Ordering::Release);
+            if s.key_expr().as_str() == f {
+                if let Ok(m) = <v1::State as usm_proto::Message>::decode(&*s.payload().to_bytes()) {
+                    let _ = tx.send(m.step);
+                }
+            }
             let (shut, cv) = &*g;
-            let mut s = shut.lock().unwrap();
-            while *s {
-                s = cv.wait_timeout(s, Duration::from_secs(20)).unwrap().0;
+            let mut shut = shut.lock().unwrap();
+            while *shut {
+                shut = cv.wait_timeout(shut, Duration::from_secs(20)).unwrap().0;
             }
         })
         .wait()
         .unwrap();
-    let stuck = |server: &Server| -> f64 {
-        let m = parse_metrics(&server.get_text("/metrics").1);
-        m.get("usm_worker_stuck_seconds{worker=\"0\"}").copied().unwrap_or(0.0)
-    };
-    assert!(eventually(Duration::from_secs(20), || stuck(&server) >= 1.5), "usmd's worker never stuck");
+    let reading = lowlatency(None);
+    let states: Sub<v1::State> = Sub::new(&reading, &first);
+    assert!(eventually(T, || entered.load(std::sync::atomic::Ordering::Acquire)), "the stopped subscriber got nothing");
+    // It reads no more; past the buffers, usmd's puts to it find the socket full.
+    std::thread::sleep(Duration::from_secs(1));
+    states.drain();
     let step = |id: &str| server.sim(id)["step"].as_u64().unwrap();
-    let frozen = step(&ids[0]);
-    std::thread::sleep(Duration::from_millis(300));
-    assert_eq!(step(&ids[0]), frozen, "the simulation went on while its worker was stuck");
+    let before = step(&ids[0]);
+    let t0 = Instant::now();
+    let mut got = 0;
+    while t0.elapsed() < Duration::from_secs(2) {
+        if states.rx.recv_timeout(Duration::from_millis(100)).is_ok() {
+            got += 1;
+        }
+    }
+    let after = step(&ids[0]);
+    assert!(after >= before + 150, "the simulation stalled: step {before} -> {after} in 2 s");
+    assert!(got >= 150, "the reading subscriber got {got} states in 2 s (100 Hz)");
+    let m = parse_metrics(&server.get_text("/metrics").1);
+    assert!(m["usm_worker_stuck_seconds{worker=\"0\"}"] < 0.5, "the worker is stuck");
 
     let (shut, cv) = &*gate;
     *shut.lock().unwrap() = false;
     cv.notify_all();
-    assert!(eventually(Duration::from_secs(10), || stuck(&server) < 0.5), "the worker stays stuck");
-    assert!(eventually(Duration::from_secs(10), || step(&ids[0]) > frozen + 50), "the simulation did not go on");
-    assert!(received.load(std::sync::atomic::Ordering::Relaxed) > 0);
-    let text = std::fs::read_to_string(&log_path).unwrap();
-    let _ = std::fs::remove_file(&log_path);
-    eprintln!("usmd's log:\n{text}");
-    assert!(text.contains("usm-worker-0") && text.contains("stuck for"), "no warning in usmd's log:\n{text}");
-    assert!(text.contains("went on after"), "no all-clear in usmd's log:\n{text}");
+    // The stopped one reads again: what its socket held, then the new states, with a gap
+    // where states to it were dropped.
+    let mut steps = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while steps.last().is_none_or(|&s| s < after + 100) {
+        assert!(Instant::now() < deadline, "no new states after reading again: {:?}", steps.last());
+        if let Ok(s) = seen.recv_timeout(Duration::from_millis(100)) {
+            steps.push(s);
+        }
+    }
+    let gap = steps.windows(2).map(|w| w[1].saturating_sub(w[0])).max().unwrap_or(0);
+    assert!(gap >= 50, "no states were dropped for the stopped subscriber (largest gap {gap} steps)");
 }
 
 /// usmd hands Zenoh's rx, acc and net runtimes over to its app runtime
