@@ -668,6 +668,7 @@ async fn create_replay(State(st): State<ApiState>, body: Body) -> Response {
         start_s: req.start,
         end_s: req.end,
         topics: req.topics.unwrap_or_default(),
+        max_message_bytes: None, // the registry sets its transport's
     };
     let reg = st.registry.clone();
     match tokio::task::spawn_blocking(move || reg.start_replay(&req.recording, opts)).await {

@@ -150,8 +150,17 @@ fn real_main() -> anyhow::Result<()> {
             }
             let zc =
                 usm_server::config::zenoh_config(zenoh_config.as_deref(), zenoh_listen.as_deref(), &zenoh_connect)?;
+            let max_message_bytes =
+                usm_server::config::is_lowlatency(&zc).then_some(usm_server::config::LOWLATENCY_MAX_MESSAGE_BYTES);
             let session = zenoh::Wait::wait(zenoh::open(zc)).map_err(|e| anyhow::anyhow!("opening zenoh: {e}"))?;
-            let opts = usm_server::replay::ReplayOptions { rate, looped, start_s: start, end_s: end, topics };
+            let opts = usm_server::replay::ReplayOptions {
+                rate,
+                looped,
+                start_s: start,
+                end_s: end,
+                topics,
+                max_message_bytes,
+            };
             let replay = usm_server::replay::Replay::start(&session, &rec, opts)?;
             out!(
                 "replaying {} as {} (replay id {}): {} messages",

@@ -477,8 +477,16 @@ impl Registry {
         }
         let rec =
             crate::session_file::RecordedSession::read(&path).map_err(|e| RegistryError::Conflict(e.to_string()))?;
-        let replay = crate::replay::Replay::start(&self.session, &rec, opts)
-            .map_err(|e| RegistryError::Conflict(e.to_string()))?;
+        let opts = crate::replay::ReplayOptions { max_message_bytes: self.limits.max_message_bytes, ..opts };
+        let replay = crate::replay::Replay::start(&self.session, &rec, opts).map_err(|e| match e {
+            crate::replay::ReplayError::TooLarge { limit, .. } => RegistryError::Limit {
+                what: "message size on Zenoh's LowLatency transport, which does not fragment (a \
+                       message of this recording on the chosen topics would be larger)",
+                field: "recording",
+                limit: format!("{limit} bytes"),
+            },
+            e => RegistryError::Conflict(e.to_string()),
+        })?;
         let out = (replay.sim_id.clone(), replay.replay_id.clone(), replay.messages);
         self.replays.lock().insert(replay.sim_id.clone(), replay);
         Ok(out)

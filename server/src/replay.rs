@@ -37,11 +37,14 @@ pub struct ReplayOptions {
     /// Key suffixes to replay (`state`, `events`, `cmd/effectors`, ..., `foxglove/scene`);
     /// empty: [`DEFAULT_TOPICS`].
     pub topics: Vec<String>,
+    /// The largest message the Zenoh transport can carry, when it does not fragment
+    /// (LowLatency); a recording with a larger message on the chosen topics is refused.
+    pub max_message_bytes: Option<usize>,
 }
 
 impl Default for ReplayOptions {
     fn default() -> Self {
-        Self { rate: 1.0, looped: false, start_s: None, end_s: None, topics: Vec::new() }
+        Self { rate: 1.0, looped: false, start_s: None, end_s: None, topics: Vec::new(), max_message_bytes: None }
     }
 }
 
@@ -55,6 +58,11 @@ pub enum ReplayError {
     Nothing { path: String, why: String },
     #[error("zenoh: {0}")]
     Bus(String),
+    #[error(
+        "{path}: a message of {bytes} bytes on the chosen topics, over the {limit} bytes that Zenoh's \
+         LowLatency transport carries (it does not fragment)"
+    )]
+    TooLarge { path: String, bytes: usize, limit: usize },
 }
 
 struct Control {
@@ -192,6 +200,13 @@ impl Replay {
                 key_names.push(key);
             }
             outs.push(Out { key_index, log_ns: m.log_time_ns, kind, data: m.data.clone() });
+        }
+        if let Some(limit) = opts.max_message_bytes {
+            // A replayed state also carries its replay id.
+            let bytes = outs.iter().map(|o| o.data.len() + replay_id.len() + 8).max().unwrap_or(0);
+            if bytes > limit {
+                return Err(ReplayError::TooLarge { path, bytes, limit });
+            }
         }
         if outs.is_empty() {
             return Err(ReplayError::Nothing {

@@ -19,6 +19,12 @@ fn bits(s: &v1::State) -> Vec<u64> {
     s.psi.iter().chain(&s.psi_dot).chain(&[p.x, p.y, v.x, v.y]).map(|x| x.to_bits()).collect()
 }
 
+/// The cross-track error shrank over the run by at least a centimetre.
+fn assert_turned_onto_path(states: &[v1::State]) {
+    let (first, last) = (&states[0], &states[states.len() - 1]);
+    assert!(last.cross_track.abs() < first.cross_track.abs() - 0.01, "{} -> {}", first.cross_track, last.cross_track);
+}
+
 /// Paper case 1 twice in lockstep: in `direct` mode, for a remote stack, and in `server`
 /// mode, the reference (ids in that order).
 async fn direct_and_reference(client: &Client) -> (String, String) {
@@ -79,13 +85,7 @@ fn remote_control_in_lockstep_equals_server_mode_bit_for_bit() {
             assert_eq!(a.effector_forces, b.effector_forces, "step {}", a.step);
         }
         // The robot really turned onto the path under remote control.
-        let (first, last) = (&report.states[0], report.states.last().unwrap());
-        assert!(
-            last.cross_track.abs() < first.cross_track.abs() - 0.01,
-            "{} -> {}",
-            first.cross_track,
-            last.cross_track
-        );
+        assert_turned_onto_path(&report.states);
         eprintln!(
             "lockstep remote control: command round trip p50 {:.0} us, p99 {:.0} us",
             report.percentile_s(0.5) * 1e6,
@@ -347,13 +347,7 @@ fn the_shipped_lowlatency_configs_carry_the_whole_interface() {
         assert_eq!(client.info(&id).await.unwrap().links, 16);
         let report = remote::run(&client, &id, 200, true).await.unwrap();
         assert_eq!(report.steps, 200);
-        let (first, last) = (&report.states[0], report.states.last().unwrap());
-        assert!(
-            last.cross_track.abs() < first.cross_track.abs() - 0.01,
-            "{} -> {}",
-            first.cross_track,
-            last.cross_track
-        );
+        assert_turned_onto_path(&report.states);
 
         let ordinary = Client::connect(&[&server.zenoh]).await.unwrap();
         assert_eq!(ordinary.pause(&id).await.unwrap().step, 200);

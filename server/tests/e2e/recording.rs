@@ -402,3 +402,30 @@ fn replays_republish_sessions_under_a_replay_id_with_live_like_control() {
 fn ctl(action: ControlAction) -> v1::ControlRequest {
     v1::ControlRequest { action: action as i32, ..Default::default() }
 }
+
+/// Zenoh's LowLatency transport does not fragment: a server on it refuses, with the field
+/// named, to replay a recording with a message too large for it, and replays one that fits.
+#[test]
+fn a_lowlatency_server_refuses_to_replay_messages_too_large_for_it() {
+    let dir = scratch("lowlatency-replay");
+    let recorder = Server::start("bigrec", &["--record-dir", dir.to_str().unwrap(), "--max-links", "4096"]);
+    let mut names = Vec::new();
+    for links in [16, 1500] {
+        let links = json!({"count": links, "length": 0.14, "mass": 0.6597, "semi_axes": [0.03, 0.05]});
+        let id = recorder.create(&scenario_with("paper-case-1.json", json!({"links": links, "record": true})));
+        std::thread::sleep(Duration::from_millis(300));
+        let (s, v) = recorder.request("POST", &format!("/v1/sims/{id}/recording/stop"), None);
+        assert_eq!(s, 200, "{v}");
+        names.push(v["recording"].as_str().unwrap().to_owned());
+    }
+    drop(recorder);
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../server/zenoh-lowlatency.example.json5");
+    let server =
+        Server::start("llreplay", &["--record-dir", dir.to_str().unwrap(), "--zenoh-config", config.to_str().unwrap()]);
+    let (s, v) = server.request("POST", "/v1/replays", Some(&json!({"recording": names[1]}).to_string()));
+    assert_eq!(s, 422, "{v}");
+    assert_eq!(v["field"], "recording", "{v}");
+    assert!(v["detail"].as_str().unwrap().contains("LowLatency"), "{v}");
+    let (s, v) = server.request("POST", "/v1/replays", Some(&json!({"recording": names[0]}).to_string()));
+    assert_eq!(s, 201, "{v}");
+}
