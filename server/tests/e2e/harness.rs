@@ -204,6 +204,26 @@ pub fn client(endpoints: &[&str]) -> zenoh::Session {
     zenoh::open(c).wait().unwrap()
 }
 
+/// The same on Zenoh's LowLatency transport (usmd must have it too, else the two fall back
+/// to the ordinary one); `rcvbuf`: the TCP receive buffer [bytes].
+pub fn lowlatency_client(endpoints: &[&str], rcvbuf: Option<usize>) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &serde_json::to_string(endpoints).unwrap()).unwrap();
+    c.insert_json5("transport/unicast/lowlatency", "true").unwrap();
+    c.insert_json5("transport/unicast/qos/enabled", "false").unwrap();
+    if let Some(bytes) = rcvbuf {
+        c.insert_json5("transport/link/tcp/so_rcvbuf", &bytes.to_string()).unwrap();
+    }
+    zenoh::open(c).wait().unwrap()
+}
+
+/// usmd's shipped LowLatency config (`server/zenoh-lowlatency.example.json5`).
+pub fn lowlatency_config() -> String {
+    concat!(env!("CARGO_MANIFEST_DIR"), "/../server/zenoh-lowlatency.example.json5").to_owned()
+}
+
 /// Decoded messages of one key expression, as a channel.
 pub struct Sub<M> {
     pub rx: mpsc::Receiver<(String, M)>,

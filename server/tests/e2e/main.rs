@@ -326,8 +326,19 @@ fn watchdog_holds_safe_commands_when_the_client_goes_silent() {
 
 #[test]
 fn two_connected_servers_are_seen_by_one_client() {
-    let a = Server::start("alpha", &[]);
-    let b = Server::start("beta", &["--zenoh-connect", &a.zenoh]);
+    two_connected_servers(("alpha", "beta"), &[], client);
+}
+
+/// The same with both servers and the client on Zenoh's LowLatency transport.
+#[test]
+fn two_connected_servers_on_the_lowlatency_transport_too() {
+    let config = lowlatency_config();
+    two_connected_servers(("alpha_ll", "beta_ll"), &["--zenoh-config", &config], |e| lowlatency_client(e, None));
+}
+
+fn two_connected_servers(ids: (&str, &str), extra: &[&str], client: impl Fn(&[&str]) -> zenoh::Session) {
+    let a = Server::start(ids.0, extra);
+    let b = Server::start(ids.1, &[extra, &["--zenoh-connect", &a.zenoh]].concat());
     let ia = a.create(&scenario_text("paper-case-1.json"));
     let ib = b.create(&scenario_text("paper-case-2.json"));
     // The client connects to A only.
@@ -339,7 +350,7 @@ fn two_connected_servers_are_seen_by_one_client() {
     // B's simulation answers its info query and streams its state through A.
     let payload = get_one(&z, &format!("usm/v1/sims/{ib}/info"));
     let info: v1::SimInfo = usm_proto::decode("SimInfo", &payload).unwrap();
-    assert_eq!(info.server_id, "beta");
+    assert_eq!(info.server_id, ids.1);
     let states: Sub<v1::State> = Sub::new(&z, &format!("usm/v1/sims/{ib}/state"));
     assert_eq!(states.next(T).sim_id, ib);
     // The servers see each other.
@@ -351,7 +362,7 @@ fn two_connected_servers_are_seen_by_one_client() {
         }
     }
     assert!(
-        names.contains(&"usm/v1/servers/alpha".to_owned()) && names.contains(&"usm/v1/servers/beta".to_owned()),
+        names.contains(&format!("usm/v1/servers/{}", ids.0)) && names.contains(&format!("usm/v1/servers/{}", ids.1)),
         "{names:?}"
     );
 }
@@ -546,26 +557,12 @@ fn metrics_report_every_simulation_and_the_workers() {
 /// and the stopped one gets the new states when it reads again.
 #[test]
 fn a_lowlatency_subscriber_that_stops_reading_loses_states_and_stalls_nothing() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let config = root.join("server/zenoh-lowlatency.example.json5");
-    let server = Server::start("stop", &["--zenoh-config", config.to_str().unwrap(), "--workers", "1"]);
+    let server = Server::start("stop", &["--zenoh-config", &lowlatency_config(), "--workers", "1"]);
     let ids: Vec<String> = (0..20)
         .map(|_| server.create(&scenario_with("paper-case-1.json", json!({"rates": {"publish_hz": 100}}))))
         .collect();
-    let lowlatency = |rcvbuf: Option<usize>| {
-        let mut c = zenoh::Config::default();
-        c.insert_json5("mode", "\"client\"").unwrap();
-        c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-        c.insert_json5("connect/endpoints", &serde_json::to_string(&[&server.zenoh]).unwrap()).unwrap();
-        c.insert_json5("transport/unicast/lowlatency", "true").unwrap();
-        c.insert_json5("transport/unicast/qos/enabled", "false").unwrap();
-        if let Some(bytes) = rcvbuf {
-            // Small, so that the socket fills within a second rather than after megabytes.
-            c.insert_json5("transport/link/tcp/so_rcvbuf", &bytes.to_string()).unwrap();
-        }
-        zenoh::open(c).wait().unwrap()
-    };
-    let stopped = lowlatency(Some(4096));
+    // A small receive buffer, so that the socket fills within a second, not after megabytes.
+    let stopped = lowlatency_client(&[&server.zenoh], Some(4096));
     // Its callback blocks (Zenoh's reading thread with it) while the gate is shut.
     let gate = std::sync::Arc::new((std::sync::Mutex::new(true), std::sync::Condvar::new()));
     let g = gate.clone();
@@ -591,7 +588,7 @@ fn a_lowlatency_subscriber_that_stops_reading_loses_states_and_stalls_nothing() 
         })
         .wait()
         .unwrap();
-    let reading = lowlatency(None);
+    let reading = lowlatency_client(&[&server.zenoh], None);
     let states: Sub<v1::State> = Sub::new(&reading, &first);
     assert!(eventually(T, || entered.load(std::sync::atomic::Ordering::Acquire)), "the stopped subscriber got nothing");
     // It reads no more; past the buffers, usmd's puts to it find the socket full.
