@@ -164,6 +164,15 @@ pub struct Registry {
     pub replays: Mutex<BTreeMap<String, crate::replay::Replay>>,
 }
 
+/// The scenario field that says how many links a robot has, for errors about its size.
+fn links_field(scenario: &Scenario) -> &'static str {
+    if matches!(scenario.links, usm_core::scenario::LinksSpec::Uniform(_)) {
+        "links.count"
+    } else {
+        "links"
+    }
+}
+
 /// How long stopping a recording may wait for the recorder to finish the file.
 const CLOSE_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -279,11 +288,7 @@ impl Registry {
         if scenario.link_count() > l.max_links {
             return Err(RegistryError::Limit {
                 what: "links per simulation",
-                field: if matches!(scenario.links, usm_core::scenario::LinksSpec::Uniform(_)) {
-                    "links.count"
-                } else {
-                    "links"
-                },
+                field: links_field(&scenario),
                 limit: l.max_links.to_string(),
             });
         }
@@ -312,11 +317,7 @@ impl Registry {
                     what: "message size on Zenoh's LowLatency transport, which does not fragment \
                            (this simulation's state or info message would be larger; fewer links \
                            or effectors, or the default transport)",
-                    field: if matches!(hosted.scenario.links, usm_core::scenario::LinksSpec::Uniform(_)) {
-                        "links.count"
-                    } else {
-                        "links"
-                    },
+                    field: links_field(&hosted.scenario),
                     limit: format!("{max} bytes, this simulation {largest}"),
                 });
             }
