@@ -473,3 +473,20 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
     drop(h);
     Ticked { next: keep.then_some(next), produced, started: start, done, late }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_thread_inside_a_step_is_reported_stuck_for_as_long_as_it_stays() {
+        let inside = Inside::new(Instant::now());
+        assert_eq!(inside.for_how_long(), Duration::ZERO);
+        inside.enter();
+        std::thread::sleep(Duration::from_millis(30));
+        let d = inside.for_how_long();
+        assert!(d >= Duration::from_millis(30) && d < Duration::from_secs(5), "{d:?}");
+        inside.leave();
+        assert_eq!(inside.for_how_long(), Duration::ZERO);
+    }
+}
