@@ -128,6 +128,8 @@ pub struct Client {
     endpoints: Vec<String>,
     /// Base URL of a server's REST API, for create and delete.
     http: Option<String>,
+    /// Bearer token for the REST API of a server started with `--api-token`.
+    api_token: Option<String>,
     /// How long queries wait for replies.
     pub timeout: Duration,
 }
@@ -154,6 +156,7 @@ impl Client {
             rejections: std::sync::Arc::default(),
             endpoints: endpoints.iter().map(|s| (*s).to_owned()).collect(),
             http: None,
+            api_token: None,
             timeout: Duration::from_secs(5),
         })
     }
@@ -189,6 +192,7 @@ impl Client {
             rejections: std::sync::Arc::default(),
             endpoints,
             http: None,
+            api_token: None,
             timeout: Duration::from_secs(5),
         })
     }
@@ -196,6 +200,12 @@ impl Client {
     /// Use this server's REST API (`http://127.0.0.1:8080`) for `create` and `delete`.
     pub fn with_http(mut self, base_url: &str) -> Self {
         self.http = Some(base_url.trim_end_matches('/').to_owned());
+        self
+    }
+
+    /// Send this bearer token with REST requests (a server started with `--api-token`).
+    pub fn with_api_token(mut self, token: &str) -> Self {
+        self.api_token = (!token.is_empty()).then(|| token.to_owned());
         self
     }
 
@@ -394,7 +404,7 @@ impl Client {
     pub async fn create(&self, scenario_json: &str) -> Result<Created, ClientError> {
         let url = format!("{}/v1/sims", self.http_base()?);
         let body = scenario_json.to_owned();
-        let (status, v) = http(url.clone(), "POST", Some(body)).await?;
+        let (status, v) = http(url.clone(), "POST", Some(body), self.api_token.clone(), self.timeout).await?;
         if status != 201 {
             return Err(ClientError::Http { url, message: problem(status, &v) });
         }
@@ -405,7 +415,7 @@ impl Client {
     /// Delete a simulation (REST `DELETE /v1/sims/{id}`).
     pub async fn delete(&self, sim: &str) -> Result<(), ClientError> {
         let url = format!("{}/v1/sims/{sim}", self.http_base()?);
-        let (status, v) = http(url.clone(), "DELETE", None).await?;
+        let (status, v) = http(url.clone(), "DELETE", None, self.api_token.clone(), self.timeout).await?;
         if status != 204 {
             return Err(ClientError::Http { url, message: problem(status, &v) });
         }
@@ -432,17 +442,29 @@ async fn http(
     url: String,
     method: &'static str,
     body: Option<String>,
+    token: Option<String>,
+    timeout: Duration,
 ) -> Result<(u16, serde_json::Value), ClientError> {
     let u = url.clone();
     let result = tokio::task::spawn_blocking(move || {
-        let agent: ureq::Agent = ureq::Agent::config_builder()
-            .http_status_as_error(false)
-            .timeout_global(Some(Duration::from_secs(30)))
-            .build()
-            .into();
+        let agent: ureq::Agent =
+            ureq::Agent::config_builder().http_status_as_error(false).timeout_global(Some(timeout)).build().into();
+        let auth = token.map(|t| format!("Bearer {t}"));
         let resp = match (method, body) {
-            ("DELETE", _) => agent.delete(&u).call(),
-            (_, Some(b)) => agent.post(&u).header("content-type", "application/json").send(b.as_str()),
+            ("DELETE", _) => {
+                let r = agent.delete(&u);
+                match &auth {
+                    Some(a) => r.header("authorization", a).call(),
+                    None => r.call(),
+                }
+            }
+            (_, Some(b)) => {
+                let r = agent.post(&u).header("content-type", "application/json");
+                match &auth {
+                    Some(a) => r.header("authorization", a).send(b.as_str()),
+                    None => r.send(b.as_str()),
+                }
+            }
             (_, None) => agent.get(&u).call(),
         };
         let mut resp = resp.map_err(|e| e.to_string())?;

@@ -30,6 +30,9 @@ struct Cli {
     /// REST address of a usmd server (for create and delete).
     #[arg(long, global = true, env = "USM_HTTP", default_value = "http://127.0.0.1:8080")]
     http: String,
+    /// Bearer token of a server started with --api-token (for create and delete).
+    #[arg(long, global = true, env = "USM_API_TOKEN", hide_env_values = true)]
+    api_token: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -120,7 +123,8 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         None if endpoints.is_empty() => Client::connect(&["tcp/127.0.0.1:7447"]).await?,
         None => Client::connect(&endpoints).await?,
     }
-    .with_http(&cli.http);
+    .with_http(&cli.http)
+    .with_api_token(cli.api_token.as_deref().unwrap_or_default());
     match cli.command {
         Command::List => {
             for s in client.list_servers().await? {
@@ -146,7 +150,10 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             // An unknown id is an error now, not a silent wait.
             client.info(&sim).await?;
             let mut states = client.subscribe_state(&sim).await?;
-            let end = seconds.map(|s| tokio::time::Instant::now() + Duration::from_secs_f64(s));
+            // At most a day: `Instant + Duration` must not overflow on any number typed.
+            let end = seconds.map(|s| {
+                tokio::time::Instant::now() + Duration::try_from_secs_f64(s.min(86_400.0)).unwrap_or_default()
+            });
             loop {
                 let left =
                     end.map_or(Duration::from_secs(3600), |e| e.saturating_duration_since(tokio::time::Instant::now()));

@@ -79,16 +79,38 @@ pub enum ClockMode {
     Lockstep,
 }
 
-/// The most a real-time factor may be.
+/// The most a real-time factor (or a replay rate) may be.
 pub const MAX_REAL_TIME_FACTOR: f64 = 10_000.0;
+/// The least a real-time factor (or a replay rate) may be: at 1 Hz one step per 1000 s of
+/// wall time. Below it the period of a step is no longer a time a scheduler can wait for
+/// (1e-300 overflows every clock type).
+pub const MIN_REAL_TIME_FACTOR: f64 = 1e-3;
+/// The shortest and longest watchdog timeout of a hosted simulation [s].
+pub const MIN_WATCHDOG_TIMEOUT_S: f64 = 1e-3;
+pub const MAX_WATCHDOG_TIMEOUT_S: f64 = 86_400.0;
+/// The longest simulated duration a scenario may ask for [s] (ten years).
+pub const MAX_DURATION_S: f64 = 3.2e8;
 
-/// Check a real-time factor (also used when it is changed at run time).
+/// Check a real-time factor or a replay rate (also used when it is changed at run time, over
+/// REST, Zenoh or for a replay): finite, within
+/// [`MIN_REAL_TIME_FACTOR`]..=[`MAX_REAL_TIME_FACTOR`].
 pub fn check_real_time_factor(field: &str, rtf: f64) -> Result<(), ScenarioError> {
-    positive(field, rtf)?;
-    if rtf > MAX_REAL_TIME_FACTOR {
-        return Err(ScenarioError::invalid(field, format!("{rtf} exceeds the limit of {MAX_REAL_TIME_FACTOR}")));
+    in_range(field, rtf, MIN_REAL_TIME_FACTOR, MAX_REAL_TIME_FACTOR)
+}
+
+/// Check a watchdog timeout [s]: within [`MIN_WATCHDOG_TIMEOUT_S`]..=[`MAX_WATCHDOG_TIMEOUT_S`].
+pub fn check_watchdog_timeout(field: &str, seconds: f64) -> Result<(), ScenarioError> {
+    in_range(field, seconds, MIN_WATCHDOG_TIMEOUT_S, MAX_WATCHDOG_TIMEOUT_S)
+}
+
+/// A finite number within `min..=max`; the error names the field and the range.
+pub fn in_range(field: &str, x: f64, min: f64, max: f64) -> Result<(), ScenarioError> {
+    finite(field, x)?;
+    if (min..=max).contains(&x) {
+        Ok(())
+    } else {
+        Err(ScenarioError::invalid(field, format!("{x} is outside the accepted range {min}..={max}")))
     }
-    Ok(())
 }
 
 fn default_name() -> String {
@@ -426,11 +448,17 @@ impl Scenario {
             ));
         }
         positive("duration", self.duration)?;
+        if self.duration > MAX_DURATION_S {
+            return Err(ScenarioError::invalid(
+                "duration",
+                format!("{} s exceeds the limit of {MAX_DURATION_S} s", self.duration),
+            ));
+        }
         if let Some(rtf) = self.real_time_factor {
             check_real_time_factor("real_time_factor", rtf)?;
         }
         if let Some(w) = self.watchdog_timeout {
-            positive("watchdog_timeout", w)?;
+            check_watchdog_timeout("watchdog_timeout", w)?;
         }
         if self.mode == Some(RunMode::Wrench) && r < 3 {
             return Err(ScenarioError::invalid(

@@ -200,3 +200,36 @@ fn per_link_form_and_overrides() {
     let again = Scenario::from_json(&s.to_json()).unwrap();
     assert_eq!(again, s);
 }
+
+/// Issue 16: every hosting number has one range, and its ends are accepted.
+#[test]
+fn hosting_numbers_have_one_range_with_accepted_ends() {
+    use usm_core::scenario::{
+        MAX_REAL_TIME_FACTOR, MAX_WATCHDOG_TIMEOUT_S, MIN_REAL_TIME_FACTOR, MIN_WATCHDOG_TIMEOUT_S,
+    };
+    for (field, bad) in [
+        ("real_time_factor", 1e-300),
+        ("real_time_factor", 0.0),
+        ("real_time_factor", 1e5),
+        ("watchdog_timeout", 1e20),
+        ("watchdog_timeout", 1e-300),
+        ("duration", 1e308),
+    ] {
+        let mut v = case1();
+        v[field] = json!(bad);
+        let e = err_of(&v);
+        assert_eq!(e.field(), field, "{e}");
+    }
+    for (field, ok) in [
+        ("real_time_factor", MIN_REAL_TIME_FACTOR),
+        ("real_time_factor", MAX_REAL_TIME_FACTOR),
+        ("watchdog_timeout", MIN_WATCHDOG_TIMEOUT_S),
+        ("watchdog_timeout", MAX_WATCHDOG_TIMEOUT_S),
+    ] {
+        let mut v = case1();
+        v[field] = json!(ok);
+        Scenario::from_json(&v.to_string()).unwrap_or_else(|e| panic!("{field}={ok}: {e}"));
+    }
+    let e = usm_core::scenario::in_range("rate", f64::NAN, 0.0, 1.0).unwrap_err();
+    assert_eq!(e.field(), "rate");
+}

@@ -90,9 +90,12 @@ class Client:
         connect: Zenoh endpoints of servers (default ``tcp/127.0.0.1:7447``, or with
             ``zenoh_config`` the file's endpoints, which ``connect`` replaces when given).
         http: base URL of a server's REST API, for :meth:`create` and :meth:`delete`.
-        timeout: seconds that queries wait for replies.
+        timeout: seconds that queries and REST requests wait for their answer, and the
+            default silence after which :meth:`states` and :meth:`events` give up.
         zenoh_config: a Zenoh json5 config file used as it is (TLS, credentials, a router,
             the LowLatency transport of ``client-rs/zenoh-lowlatency-client.example.json5``).
+        api_token: the bearer token of a server started with ``--api-token`` (sent with every
+            REST request); default the ``USM_API_TOKEN`` environment variable.
 
     Raises:
         ClientError: when no endpoint can be reached (the message names them), or the config
@@ -100,9 +103,11 @@ class Client:
     """
 
     def __init__(self, connect: Sequence[str] | None = None, http: str = "http://127.0.0.1:8080",
-                 timeout: float = 5.0, zenoh_config: str | os.PathLike | None = None):
+                 timeout: float = 5.0, zenoh_config: str | os.PathLike | None = None,
+                 api_token: str | None = None):
         self.http = http.rstrip("/")
         self.timeout = timeout
+        self.api_token = api_token if api_token is not None else os.environ.get("USM_API_TOKEN") or None
         if zenoh_config is None:
             self.endpoints = list(connect) if connect is not None else ["tcp/127.0.0.1:7447"]
             conf = zenoh.Config()
@@ -228,12 +233,18 @@ class Client:
         return MessageStream(self, key, cls, timeout)
 
     def states(self, sim: str, timeout: float | None = None) -> MessageStream:
-        """Iterate over the states of ``sim`` as they arrive; raises ClientError after ``timeout`` s of silence."""
-        return self._iterate(_key(sim, "state"), pb.State, timeout)
+        """Iterate over the states of ``sim`` as they arrive; raises ClientError after ``timeout``
+        s of silence (default: the client's ``timeout``; ``math.inf`` waits for ever)."""
+        return self._iterate(_key(sim, "state"), pb.State, self._wait(timeout))
 
     def events(self, sim: str, timeout: float | None = None) -> MessageStream:
-        """Iterate over the events of ``sim``."""
-        return self._iterate(_key(sim, "events"), pb.Event, timeout)
+        """Iterate over the events of ``sim``; raises ClientError after ``timeout`` s of silence
+        (default: the client's ``timeout``; ``math.inf`` waits for ever)."""
+        return self._iterate(_key(sim, "events"), pb.Event, self._wait(timeout))
+
+    def _wait(self, timeout: float | None) -> float | None:
+        t = self.timeout if timeout is None else float(timeout)
+        return None if t == float("inf") else t
 
     # Commands ------------------------------------------------------------------------------
 
@@ -279,17 +290,20 @@ class Client:
             forces=list(map(float, forces_n)), joint_kind=_joint_kind(kind), joint_values=list(map(float, joint_values))))
 
     def send_wrench(self, sim: str, wrench: Sequence[float]) -> None:
-        """The desired CM wrench (F_x, F_y, torque) for server-side allocation (wrench mode)."""
-        fx, fy, tz = map(float, wrench)
-        self._put(sim, "cmd/wrench", pb.WrenchCommand(wrench=pb.Wrench(fx=fx, fy=fy, torque=tz)))
+        """The desired CM wrench tau_CM = (F_x [N], F_y [N], M_z [N m]) for server-side
+        allocation (wrench mode)."""
+        fx, fy, mz = map(float, wrench)
+        self._put(sim, "cmd/wrench", pb.WrenchCommand(wrench=pb.Wrench(fx=fx, fy=fy, mz=mz)))
 
     # REST ----------------------------------------------------------------------------------
 
     def _rest(self, method: str, path: str, body: bytes | None = None) -> tuple[int, dict]:
-        req = urllib.request.Request(self.http + path, data=body, method=method,
-                                     headers={"content-type": "application/json"})
+        headers = {"content-type": "application/json"}
+        if self.api_token:
+            headers["authorization"] = f"Bearer {self.api_token}"
+        req = urllib.request.Request(self.http + path, data=body, method=method, headers=headers)
         try:
-            with urllib.request.urlopen(req, timeout=30) as r:
+            with urllib.request.urlopen(req, timeout=self.timeout) as r:
                 text = r.read().decode()
                 return r.status, (json.loads(text) if text else {})
         except urllib.error.HTTPError as e:

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use axum::body::{Body, Bytes};
 use axum::extract::{Path, Query, Request, State};
-use axum::http::{header, HeaderMap, Method, StatusCode};
+use axum::http::{header, Method, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -21,6 +21,10 @@ use crate::registry::{Control, Registry, RegistryError};
 pub struct ApiState {
     pub registry: Arc<Registry>,
     pub api_token: Option<String>,
+    /// Host names accepted in `Host` and `Origin` (lower case, no port; `*`: any).
+    pub allowed_hosts: Arc<Vec<String>>,
+    /// Places for concurrent recording downloads (`Limits::max_downloads`).
+    pub downloads: Arc<tokio::sync::Semaphore>,
 }
 
 /// RFC 9457 problem details.
@@ -86,6 +90,7 @@ impl From<RegistryError> for Problem {
                 p
             }
             RegistryError::Conflict(_) => Problem::new(StatusCode::CONFLICT, e.to_string()),
+            RegistryError::Forbidden(_) => Problem::new(StatusCode::FORBIDDEN, e.to_string()),
             RegistryError::Bus(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
             // The disk or the recorder failed: the server's problem, not the request's.
             RegistryError::Recording(_) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
@@ -151,6 +156,11 @@ pub struct SimView {
     pub recording: Option<String>,
     /// Messages the recorder had to drop (queue full); each loss is also noted in the file.
     pub recording_lost: u64,
+    /// Why the last recording stopped, when it failed (write error, size or duration limit).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub recording_error: Option<String>,
+    /// Steps of a step request not taken yet (a 202 answer's progress).
+    pub steps_pending: u64,
     pub keys: SimKeys,
 }
 
@@ -178,6 +188,8 @@ fn view(info: usm_proto::v1::SimInfo) -> SimView {
         fault: (!info.fault.is_empty()).then_some(info.fault),
         recording: (!info.recording.is_empty()).then_some(info.recording),
         recording_lost: info.recording_lost,
+        recording_error: (!info.recording_error.is_empty()).then_some(info.recording_error),
+        steps_pending: info.steps_pending,
     }
 }
 
@@ -196,7 +208,6 @@ pub struct RecordingView {
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct RecordingList {
-    pub dir: String,
     pub recordings: Vec<RecordingView>,
 }
 
@@ -289,9 +300,82 @@ pub fn router(state: ApiState) -> Router {
         .with_state(state)
 }
 
-/// Bearer token on mutating requests; body size limit with a JSON answer.
+/// The host part of a `Host` header value or of an origin's authority: no port, no
+/// brackets, lower case.
+fn host_part(authority: &str) -> String {
+    let a = authority.trim();
+    let host = if let Some(rest) = a.strip_prefix('[') {
+        rest.split(']').next().unwrap_or("")
+    } else if a.matches(':').count() > 1 {
+        a // a bare IPv6 address
+    } else {
+        a.split(':').next().unwrap_or("")
+    };
+    host.to_ascii_lowercase()
+}
+
+fn host_allowed(st: &ApiState, host: &str) -> bool {
+    st.allowed_hosts.iter().any(|h| h == "*" || h == host)
+}
+
+fn forbidden(detail: String, field: &str) -> Response {
+    Problem::new(StatusCode::FORBIDDEN, detail).field(field).into_response()
+}
+
+/// Who may send this request: the `Host` it names must be one of ours (a DNS-rebinding
+/// page names its own), and a mutating request from a browser must come from one of our
+/// origins and be JSON (a cross-site form or `text/plain` post is a "simple" request that
+/// no CORS preflight stops).
+fn check_origin(st: &ApiState, req: &Request, mutating: bool) -> Result<(), Response> {
+    let headers = req.headers();
+    if let Some(host) = headers.get(header::HOST) {
+        let host = host_part(host.to_str().unwrap_or("\u{fffd}"));
+        if !host_allowed(st, &host) {
+            return Err(forbidden(
+                format!("Host {host:?} is not one this server answers to; start usmd with --allowed-host {host} to allow it"),
+                "Host",
+            ));
+        }
+    }
+    if !mutating {
+        return Ok(());
+    }
+    if let Some(origin) = headers.get(header::ORIGIN) {
+        let origin = origin.to_str().unwrap_or("null");
+        let authority = origin.strip_prefix("http://").or_else(|| origin.strip_prefix("https://"));
+        let ok = authority.is_some_and(|a| host_allowed(st, &host_part(a.split('/').next().unwrap_or(""))));
+        if !ok {
+            return Err(forbidden(
+                format!(
+                    "Origin {origin:?} may not change anything on this server (allowed hosts: {})",
+                    st.allowed_hosts.join(", ")
+                ),
+                "Origin",
+            ));
+        }
+    }
+    if let Some(ct) = headers.get(header::CONTENT_TYPE) {
+        let ct = ct.to_str().unwrap_or("");
+        let essence = ct.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+        if essence != "application/json" {
+            return Err(Problem::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                format!("content type {ct:?}: this endpoint takes application/json (curl: -H 'Content-Type: application/json')"),
+            )
+            .field("Content-Type")
+            .into_response());
+        }
+    }
+    Ok(())
+}
+
+/// Host and origin rules, bearer token on mutating requests, body size limit with a JSON
+/// answer.
 async fn guard(State(st): State<ApiState>, req: Request, next: Next) -> Response {
     let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    if let Err(r) = check_origin(&st, &req, mutating) {
+        return r;
+    }
     if mutating {
         if let Some(token) = &st.api_token {
             let ok = req
@@ -320,6 +404,19 @@ async fn guard(State(st): State<ApiState>, req: Request, next: Next) -> Response
     next.run(req).await
 }
 
+/// A blocking task of a handler that did not finish (it panicked, or the runtime is
+/// shutting down): logged with its cause, answered without it (no server internals in
+/// responses).
+fn join_failed(what: &str, e: &tokio::task::JoinError) -> Response {
+    tracing::error!("{what}: {e}");
+    if e.is_panic() {
+        Problem::new(StatusCode::INTERNAL_SERVER_ERROR, format!("{what}: internal error (logged by the server)"))
+            .into_response()
+    } else {
+        Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("{what}: the server is shutting down")).into_response()
+    }
+}
+
 fn too_large(limit: usize) -> Response {
     let mut p = Problem::new(StatusCode::PAYLOAD_TOO_LARGE, format!("request body exceeds the limit of {limit} bytes"));
     p.limit = Some(format!("{limit} bytes"));
@@ -337,20 +434,8 @@ async fn read_body(body: Body, limit: usize) -> Result<Bytes, Response> {
 /// Create a simulation from a scenario file (`docs/scenario.md`), sent as it is.
 #[utoipa::path(post, path = "/v1/sims", request_body(content = Object, description = "a scenario (docs/scenario.md)"),
     responses((status = 201, body = SimView), (status = 400, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem), (status = 429, body = Problem)))]
-async fn create_sim(State(st): State<ApiState>, headers: HeaderMap, body: Body) -> Response {
-    if let Some(ct) = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()) {
-        // curl --data sends form encoding by default; accept it too, the body is JSON.
-        let ok = ct.starts_with("application/json")
-            || ct.starts_with("application/x-www-form-urlencoded")
-            || ct.starts_with("text/plain");
-        if !ok {
-            return Problem::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                format!("content type {ct:?}: send the scenario as application/json"),
-            )
-            .into_response();
-        }
-    }
+async fn create_sim(State(st): State<ApiState>, body: Body) -> Response {
+    // The content type was checked by `guard` (JSON only).
     let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
         Ok(b) => b,
         Err(r) => return r,
@@ -370,7 +455,7 @@ async fn create_sim(State(st): State<ApiState>, headers: HeaderMap, body: Body) 
             (StatusCode::CREATED, [(header::LOCATION, loc)], Json(v)).into_response()
         }
         Ok(Err(e)) => Problem::from(e).into_response(),
-        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("create failed: {e}")).into_response(),
+        Err(e) => join_failed("create failed", &e),
     }
 }
 
@@ -391,9 +476,12 @@ async fn get_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response
 
 #[utoipa::path(delete, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 204), (status = 404, body = Problem)))]
 async fn delete_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
-    match st.registry.delete(&id) {
-        Ok(()) => StatusCode::NO_CONTENT.into_response(),
-        Err(e) => Problem::from(e).into_response(),
+    // Closing a recording waits for the recorder (bounded): off the async workers.
+    let reg = st.registry.clone();
+    match tokio::task::spawn_blocking(move || reg.delete(&id)).await {
+        Ok(Ok(())) => StatusCode::NO_CONTENT.into_response(),
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => join_failed("delete failed", &e),
     }
 }
 
@@ -443,14 +531,32 @@ async fn step_sim(
             }
         }
     }
-    let reg = st.registry.clone();
-    let op = Control::Step(steps.unwrap_or(1));
-    match tokio::task::spawn_blocking(move || reg.control(&id, op)).await {
-        Ok(Ok(info)) => Json(view(info)).into_response(),
-        Ok(Err(e)) => Problem::from(e).into_response(),
-        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("step failed: {e}")).into_response(),
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let done: crate::registry::StepDone = Box::new(move |result| {
+        let _ = tx.send(result);
+    });
+    if let Err(e) = st.registry.step(&id, steps.unwrap_or(1), done) {
+        return Problem::from(e).into_response();
+    }
+    // The scheduler takes the steps between the other simulations' steps; this handler only
+    // waits for the answer, and not for long: past STEP_WAIT it answers 202 with the
+    // progress (`steps_pending` of GET /v1/sims/{id}), and the request goes on.
+    match tokio::time::timeout(STEP_WAIT, rx).await {
+        Ok(Ok(Ok(info))) => Json(view(info)).into_response(),
+        Ok(Ok(Err(why))) => Problem::new(StatusCode::CONFLICT, why).into_response(),
+        Ok(Err(_)) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, "the server is shutting down").into_response(),
+        Err(_) => match st.registry.get(&id) {
+            Some(e) => {
+                let v = view(e.hosted.lock().summary(&st.registry.server_id));
+                (StatusCode::ACCEPTED, [(header::LOCATION, format!("/v1/sims/{id}"))], Json(v)).into_response()
+            }
+            None => Problem::from(RegistryError::NotFound(id)).into_response(),
+        },
     }
 }
+
+/// How long a step request's answer waits for its steps before it says 202 Accepted.
+const STEP_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 #[utoipa::path(post, path = "/v1/sims/{id}/real_time_factor", params(("id" = String, Path)), request_body = RateRequest,
     responses((status = 200, body = SimView), (status = 404, body = Problem), (status = 422, body = Problem)))]
@@ -510,6 +616,7 @@ async fn list_recordings(State(st): State<ApiState>) -> Response {
             if check_recording_name(&name).is_err() {
                 continue;
             }
+            // DirEntry::metadata does not follow links: a link is not listed.
             let Ok(meta) = entry.metadata() else { continue };
             if !meta.is_file() {
                 continue;
@@ -532,13 +639,12 @@ async fn list_recordings(State(st): State<ApiState>) -> Response {
     })
     .await;
     match listed {
-        Ok(Ok(recordings)) => {
-            Json(RecordingList { dir: st.registry.record_dir.display().to_string(), recordings }).into_response()
-        }
+        Ok(Ok(recordings)) => Json(RecordingList { recordings }).into_response(),
         Ok(Err(e)) => {
-            Problem::new(StatusCode::INTERNAL_SERVER_ERROR, format!("listing recordings: {e}")).into_response()
+            tracing::error!("listing the record directory: {e}");
+            Problem::new(StatusCode::INTERNAL_SERVER_ERROR, format!("listing recordings: {}", e.kind())).into_response()
         }
-        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("listing recordings: {e}")).into_response(),
+        Err(e) => join_failed("listing recordings", &e),
     }
 }
 
@@ -549,20 +655,61 @@ async fn get_recording(State(st): State<ApiState>, Path(name): Path<String>) -> 
     if let Err(why) = check_recording_name(&name) {
         return bad_name("name", why);
     }
+    let Ok(permit) = st.downloads.clone().try_acquire_owned() else {
+        let max = st.registry.limits.max_downloads;
+        let mut p = Problem::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            format!("{max} recordings are being downloaded already; try again when one has finished"),
+        );
+        p.limit = Some(max.to_string());
+        return p.into_response();
+    };
     let path = st.registry.record_dir.join(&name);
-    match tokio::fs::read(&path).await {
-        Ok(bytes) => (
-            [
-                (header::CONTENT_TYPE, "application/octet-stream".to_owned()),
-                (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}\"")),
-            ],
-            bytes,
-        )
-            .into_response(),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            Problem::new(StatusCode::NOT_FOUND, format!("no recording {name:?}")).into_response()
+    let n = name.clone();
+    let opened = tokio::task::spawn_blocking(move || -> Result<std::fs::File, RegistryError> {
+        let meta = crate::registry::recording_file(&path, &n)?;
+        let file = std::fs::File::open(&path).map_err(|_| RegistryError::NotFound(format!("recording {n}")))?;
+        // The file opened is the regular file looked at (not a link swapped in between).
+        use std::os::unix::fs::MetadataExt as _;
+        let opened = file.metadata().map_err(|_| RegistryError::NotFound(format!("recording {n}")))?;
+        if (opened.dev(), opened.ino()) != (meta.dev(), meta.ino()) {
+            return Err(RegistryError::Forbidden(format!("recording {n} changed while it was opened")));
         }
-        Err(e) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, format!("reading {name}: {e}")).into_response(),
+        Ok(file)
+    })
+    .await;
+    let file = match opened {
+        Ok(Ok(f)) => f,
+        Ok(Err(e)) => return Problem::from(e).into_response(),
+        Err(e) => return join_failed("download", &e),
+    };
+    // Streamed from disk in chunks: memory does not grow with the file. The permit goes with
+    // the body, so it counts until the download ends (or its connection times out).
+    let reader = Permitted { file: tokio::fs::File::from_std(file), _permit: permit };
+    let body = Body::from_stream(tokio_util::io::ReaderStream::with_capacity(reader, 64 * 1024));
+    (
+        [
+            (header::CONTENT_TYPE, "application/octet-stream".to_owned()),
+            (header::CONTENT_DISPOSITION, format!("attachment; filename=\"{name}\"")),
+        ],
+        body,
+    )
+        .into_response()
+}
+
+/// A download's file with its place among the concurrent downloads.
+struct Permitted {
+    file: tokio::fs::File,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl tokio::io::AsyncRead for Permitted {
+    fn poll_read(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+        buf: &mut tokio::io::ReadBuf<'_>,
+    ) -> std::task::Poll<std::io::Result<()>> {
+        std::pin::Pin::new(&mut self.file).poll_read(cx, buf)
     }
 }
 
@@ -580,7 +727,7 @@ async fn start_recording(State(st): State<ApiState>, Path(id): Path<String>) -> 
     match tokio::task::spawn_blocking(move || reg.start_recording(&i)).await {
         Ok(Ok(name)) => recording_reply(StatusCode::CREATED, &id, &name),
         Ok(Err(e)) => Problem::from(e).into_response(),
-        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("start recording: {e}")).into_response(),
+        Err(e) => join_failed("start recording", &e),
     }
 }
 
@@ -593,7 +740,7 @@ async fn stop_recording(State(st): State<ApiState>, Path(id): Path<String>) -> R
     match tokio::task::spawn_blocking(move || reg.stop_recording(&i)).await {
         Ok(Ok(name)) => recording_reply(StatusCode::OK, &id, &name),
         Ok(Err(e)) => Problem::from(e).into_response(),
-        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("stop recording: {e}")).into_response(),
+        Err(e) => join_failed("stop recording", &e),
     }
 }
 
@@ -677,7 +824,7 @@ async fn create_replay(State(st): State<ApiState>, body: Body) -> Response {
             None => Problem::new(StatusCode::NOT_FOUND, format!("replay {id} ended")).into_response(),
         },
         Ok(Err(e)) => Problem::from(e).into_response(),
-        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("replay: {e}")).into_response(),
+        Err(e) => join_failed("replay", &e),
     }
 }
 
@@ -700,7 +847,7 @@ async fn delete_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Re
     match tokio::task::spawn_blocking(move || reg.stop_replay(&id)).await {
         Ok(Ok(())) => StatusCode::NO_CONTENT.into_response(),
         Ok(Err(e)) => Problem::from(e).into_response(),
-        Err(e) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("replay: {e}")).into_response(),
+        Err(e) => join_failed("replay", &e),
     }
 }
 
@@ -794,6 +941,25 @@ async fn metrics(State(st): State<ApiState>) -> Response {
     );
     for (i, w) in workers.iter().enumerate() {
         let _ = writeln!(out, "usm_worker_stuck_seconds{{worker=\"{i}\"}} {}", w.stuck.as_secs_f64());
+    }
+    for (name, help, value) in [
+        (
+            "usm_sim_panics_total",
+            "Panics caught in simulation steps (each faulted its simulation only).",
+            crate::scheduler::panics_caught(),
+        ),
+        (
+            "usm_worker_restarts_total",
+            "Scheduler workers restarted after a panic outside a step.",
+            crate::scheduler::worker_restarts(),
+        ),
+        (
+            "usm_recording_failures_total",
+            "Recordings ended by a write error (a full disk, an I/O error).",
+            crate::record::recording_failures(),
+        ),
+    ] {
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}");
     }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }

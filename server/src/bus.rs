@@ -14,7 +14,7 @@ use zenoh::Wait;
 
 use crate::hosted::{CommandKind, StepOutput};
 use crate::keys;
-use crate::registry::{Control, Registry, RegistryError};
+use crate::registry::{Control, Registry};
 
 /// Declarations kept alive for the server's lifetime.
 #[derive(Debug)]
@@ -132,13 +132,32 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
                 return;
             }
             let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-            let reply = match handle_control(&r, sim_id, &payload) {
-                Ok(info) => v1::ControlReply { ok: true, error: String::new(), info: Some(info) },
-                Err(e) => v1::ControlReply { ok: false, error: e, info: None },
+            // A step request is answered when its last step is published (by the scheduler's
+            // thread that publishes it), never waited for here.
+            let reply = match decode_control(&payload) {
+                Ok(Request::Step(steps)) => {
+                    let slot = Arc::new(parking_lot::Mutex::new(Some(query)));
+                    let answer = slot.clone();
+                    let done: crate::registry::StepDone = Box::new(move |result| {
+                        if let Some(q) = answer.lock().take() {
+                            send_control_reply(&q, &control_reply(result));
+                        }
+                    });
+                    match r.step(sim_id, steps, done) {
+                        Ok(()) => return,
+                        Err(e) => {
+                            // Refused before it started: answered here.
+                            if let Some(q) = slot.lock().take() {
+                                send_control_reply(&q, &control_reply(Err(e.to_string())));
+                            }
+                            return;
+                        }
+                    }
+                }
+                Ok(Request::Control(op)) => control_reply(r.control(sim_id, op).map_err(|e| e.to_string())),
+                Err(e) => control_reply(Err(e)),
             };
-            if let Err(e) = query.reply(key.clone(), reply.encode_to_vec()).wait() {
-                tracing::warn!("control reply: {e}");
-            }
+            send_control_reply(&query, &reply);
         })
         .wait()
         .map_err(zerr)?;
@@ -170,16 +189,34 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
     Ok(BusHandles { _commands: commands, _info: info, _control: control, _servers: servers, _token: token })
 }
 
-fn handle_control(reg: &Registry, sim_id: &str, payload: &[u8]) -> Result<v1::SimInfo, String> {
+fn send_control_reply(query: &zenoh::query::Query, reply: &v1::ControlReply) {
+    if let Err(e) = query.reply(query.key_expr().clone(), reply.encode_to_vec()).wait() {
+        tracing::warn!("control reply: {e}");
+    }
+}
+
+fn control_reply(result: Result<v1::SimInfo, String>) -> v1::ControlReply {
+    match result {
+        Ok(info) => v1::ControlReply { ok: true, error: String::new(), info: Some(info) },
+        Err(e) => v1::ControlReply { ok: false, error: e, info: None },
+    }
+}
+
+/// What a control request asks for.
+enum Request {
+    Control(Control),
+    Step(u32),
+}
+
+fn decode_control(payload: &[u8]) -> Result<Request, String> {
     let req: v1::ControlRequest = usm_proto::decode("ControlRequest", payload).map_err(|e| e.to_string())?;
-    let op = match ControlAction::try_from(req.action) {
-        Ok(ControlAction::Pause) => Control::Pause,
-        Ok(ControlAction::Resume) => Control::Resume,
-        Ok(ControlAction::Reset) => Control::Reset,
-        Ok(ControlAction::Step) => Control::Step(req.steps.max(1)),
-        Ok(ControlAction::SetRealTimeFactor) => Control::SetRealTimeFactor(req.real_time_factor),
+    Ok(match ControlAction::try_from(req.action) {
+        Ok(ControlAction::Pause) => Request::Control(Control::Pause),
+        Ok(ControlAction::Resume) => Request::Control(Control::Resume),
+        Ok(ControlAction::Reset) => Request::Control(Control::Reset),
+        Ok(ControlAction::Step) => Request::Step(req.steps.max(1)),
+        Ok(ControlAction::SetRealTimeFactor) => Request::Control(Control::SetRealTimeFactor(req.real_time_factor)),
         Ok(ControlAction::Seek) => return Err("seek applies to replays only".into()),
         _ => return Err(format!("unknown control action {}", req.action)),
-    };
-    reg.control(sim_id, op).map_err(|e: RegistryError| e.to_string())
+    })
 }

@@ -35,6 +35,11 @@ pub struct ServeArgs {
     /// Bearer token required by every mutating REST endpoint.
     #[arg(long, env = "USMD_API_TOKEN", hide_env_values = true)]
     pub api_token: Option<String>,
+    /// A host name (or IP) the REST API answers to in `Host` and `Origin`, beside loopback
+    /// and the --http address (repeatable; `*` for any). Requests naming another host are
+    /// refused (403): a web page cannot drive the server, DNS rebinding cannot read it.
+    #[arg(long = "allowed-host", env = "USMD_ALLOWED_HOSTS", value_delimiter = ',')]
+    pub allowed_hosts: Vec<String>,
     /// Most simulations this server hosts.
     #[arg(long, env = "USMD_MAX_SIMS")]
     pub max_sims: Option<usize>,
@@ -47,6 +52,31 @@ pub struct ServeArgs {
     /// Largest REST request body [bytes].
     #[arg(long, env = "USMD_MAX_BODY_BYTES")]
     pub max_body_bytes: Option<usize>,
+    /// Most HTTP connections at once (default 256); more wait to be accepted.
+    #[arg(long, env = "USMD_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Seconds an HTTP connection may make no progress (no byte read or written) before it
+    /// is closed (default 30).
+    #[arg(long, env = "USMD_HTTP_IDLE_TIMEOUT")]
+    pub http_idle_timeout: Option<f64>,
+    /// Most replays running at once (default 16).
+    #[arg(long, env = "USMD_MAX_REPLAYS")]
+    pub max_replays: Option<usize>,
+    /// Most recording downloads at once (default 8).
+    #[arg(long, env = "USMD_MAX_DOWNLOADS")]
+    pub max_downloads: Option<usize>,
+    /// Largest recording [bytes of messages, before compression] (default 4 GiB); a
+    /// recording that reaches it is closed with an event.
+    #[arg(long, env = "USMD_MAX_RECORDING_BYTES")]
+    pub max_recording_bytes: Option<u64>,
+    /// Longest recording [simulated s] (default 86400); one that reaches it is closed with
+    /// an event.
+    #[arg(long, env = "USMD_MAX_RECORDING_S")]
+    pub max_recording_s: Option<f64>,
+    /// Largest recording file a replay reads [bytes] (default 1 GiB; replays hold the
+    /// recording's messages in memory).
+    #[arg(long, env = "USMD_MAX_REPLAY_FILE_BYTES")]
+    pub max_replay_file_bytes: Option<u64>,
     /// Scheduler worker threads (default: the number of cores).
     #[arg(long, env = "USMD_WORKERS")]
     pub workers: Option<usize>,
@@ -90,10 +120,18 @@ pub struct FileConfig {
     pub zenoh_config: Option<PathBuf>,
     pub demo: Option<bool>,
     pub api_token: Option<String>,
+    pub allowed_hosts: Option<Vec<String>>,
     pub max_sims: Option<usize>,
     pub max_links: Option<usize>,
     pub max_step_hz: Option<u32>,
     pub max_body_bytes: Option<usize>,
+    pub max_connections: Option<usize>,
+    pub http_idle_timeout: Option<f64>,
+    pub max_replays: Option<usize>,
+    pub max_downloads: Option<usize>,
+    pub max_recording_bytes: Option<u64>,
+    pub max_recording_s: Option<f64>,
+    pub max_replay_file_bytes: Option<u64>,
     pub workers: Option<usize>,
     pub server_id: Option<String>,
     pub shutdown_timeout: Option<f64>,
@@ -103,7 +141,7 @@ pub struct FileConfig {
 }
 
 /// Limits reported in errors when hit.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {
     pub max_sims: usize,
     pub max_links: usize,
@@ -112,11 +150,72 @@ pub struct Limits {
     /// The largest state or info message a simulation may have; set when the Zenoh
     /// transport cannot fragment (LowLatency), not configured directly.
     pub max_message_bytes: Option<usize>,
+    pub max_connections: usize,
+    pub http_idle_s: f64,
+    pub max_replays: usize,
+    pub max_downloads: usize,
+    pub max_recording_bytes: u64,
+    pub max_recording_s: f64,
+    pub max_replay_file_bytes: u64,
 }
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { max_sims: 2000, max_links: 256, max_step_hz: 2000, max_body_bytes: 1 << 20, max_message_bytes: None }
+        Self {
+            max_sims: 2000,
+            max_links: 256,
+            max_step_hz: 2000,
+            max_body_bytes: 1 << 20,
+            max_message_bytes: None,
+            max_connections: 256,
+            http_idle_s: 30.0,
+            max_replays: 16,
+            max_downloads: 8,
+            max_recording_bytes: 4 << 30,
+            max_recording_s: 86_400.0,
+            max_replay_file_bytes: 1 << 30,
+        }
+    }
+}
+
+impl Limits {
+    /// The recording limits as the recorder takes them.
+    pub fn recording(&self) -> crate::record::RecordingLimits {
+        crate::record::RecordingLimits {
+            max_bytes: self.max_recording_bytes,
+            max_span_ns: crate::hosted::seconds(self.max_recording_s).as_nanos().try_into().unwrap_or(u64::MAX),
+        }
+    }
+}
+
+/// Faults injected on purpose, for the tests that show what a fault does to the others:
+/// `USMD_FAILPOINTS=step-panic=NAME@STEP` makes every simulation whose scenario is named
+/// NAME panic in its step from step STEP on. Unset in normal use.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Failpoints {
+    pub step_panic: Option<(String, u64)>,
+}
+
+impl Failpoints {
+    /// Parse `USMD_FAILPOINTS`' value; the error names what is wrong.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let mut f = Self::default();
+        for item in text.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            let Some(spec) = item.strip_prefix("step-panic=") else {
+                return Err(format!("USMD_FAILPOINTS: unknown failpoint {item:?} (known: step-panic=NAME@STEP)"));
+            };
+            let (name, step) = spec
+                .rsplit_once('@')
+                .and_then(|(n, k)| Some((n.to_owned(), k.parse::<u64>().ok()?)))
+                .ok_or_else(|| format!("USMD_FAILPOINTS: {item:?} is not step-panic=NAME@STEP"))?;
+            f.step_panic = Some((name, step));
+        }
+        Ok(f)
+    }
+
+    /// The step from which a simulation of this scenario name panics, if any.
+    pub fn step_panic_of(&self, scenario_name: &str) -> Option<u64> {
+        self.step_panic.as_ref().filter(|(n, _)| n == scenario_name).map(|(_, k)| *k)
     }
 }
 
@@ -140,6 +239,8 @@ pub struct ServeConfig {
     pub zenoh_config: Option<PathBuf>,
     pub demo: bool,
     pub api_token: Option<String>,
+    /// Host names the REST API answers to (loopback, the --http address, the user's).
+    pub allowed_hosts: Vec<String>,
     pub limits: Limits,
     pub workers: usize,
     pub server_id: String,
@@ -177,8 +278,18 @@ impl ServeConfig {
             .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(2))
             .clamp(1, 256);
         let default_http: SocketAddr = DEFAULT_HTTP.parse().map_err(|e| anyhow::anyhow!("default address: {e}"))?;
+        let http = args.http.or(file.http).unwrap_or(default_http);
+        let mut allowed_hosts: Vec<String> = ["localhost", "127.0.0.1", "::1"].map(str::to_owned).to_vec();
+        if !http.ip().is_unspecified() {
+            allowed_hosts.push(http.ip().to_string());
+        }
+        let extra =
+            if args.allowed_hosts.is_empty() { file.allowed_hosts.unwrap_or_default() } else { args.allowed_hosts };
+        allowed_hosts.extend(extra.into_iter().map(|h| h.trim().trim_matches(['[', ']']).to_ascii_lowercase()));
+        allowed_hosts.retain(|h| !h.is_empty());
         Ok(Self {
-            http: args.http.or(file.http).unwrap_or(default_http),
+            http,
+            allowed_hosts,
             zenoh_listen: (listen != "none").then_some(listen),
             zenoh_connect: if args.zenoh_connect.is_empty() {
                 file.zenoh_connect.unwrap_or_default()
@@ -194,6 +305,19 @@ impl ServeConfig {
                 max_step_hz: args.max_step_hz.or(file.max_step_hz).unwrap_or(d.max_step_hz),
                 max_body_bytes: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(d.max_body_bytes),
                 max_message_bytes: None,
+                max_connections: args.max_connections.or(file.max_connections).unwrap_or(d.max_connections).max(1),
+                http_idle_s: args.http_idle_timeout.or(file.http_idle_timeout).unwrap_or(d.http_idle_s),
+                max_replays: args.max_replays.or(file.max_replays).unwrap_or(d.max_replays),
+                max_downloads: args.max_downloads.or(file.max_downloads).unwrap_or(d.max_downloads).max(1),
+                max_recording_bytes: args
+                    .max_recording_bytes
+                    .or(file.max_recording_bytes)
+                    .unwrap_or(d.max_recording_bytes),
+                max_recording_s: args.max_recording_s.or(file.max_recording_s).unwrap_or(d.max_recording_s),
+                max_replay_file_bytes: args
+                    .max_replay_file_bytes
+                    .or(file.max_replay_file_bytes)
+                    .unwrap_or(d.max_replay_file_bytes),
             },
             workers,
             server_id,

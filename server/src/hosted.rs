@@ -138,14 +138,34 @@ pub struct Hosted {
     pub commands_rejected: u64,
     pub late_steps: u64,
     pub steps_taken: u64,
+    /// Steps a step request asked for and the scheduler has not taken yet: it takes them
+    /// one per turn between the other simulations' steps, never all at once under this lock.
+    steps_pending: u64,
+    /// Test failpoint (`USMD_FAILPOINTS`): the step from this step number on panics, as a bug
+    /// in the step would, so that the tests can show that a panic faults only its simulation.
+    pub panic_at_step: Option<u64>,
     /// The open recording, if any.
     recording: Option<Recording>,
     /// Messages lost by this simulation's earlier recordings.
     recording_lost_before: u64,
+    /// Why the last recording ended on the recorder's side (write error, limit).
+    recording_error: Option<String>,
     /// Re-simulation: the watchdog trips only when told to (as recorded), never on time.
     driven: bool,
     /// The measured real-time factor.
     pub rtf: RtfMeter,
+}
+
+/// Seconds as a `Duration`, never panicking: the validated ranges keep every value here far
+/// inside what a `Duration` holds; anything else saturates (NaN and negatives to zero, huge
+/// values to about four months, so that `Instant + seconds(x)` cannot overflow either).
+pub fn seconds(s: f64) -> Duration {
+    const MAX_S: f64 = 1e7;
+    if s.is_nan() || s <= 0.0 {
+        Duration::ZERO
+    } else {
+        Duration::from_secs_f64(s.min(MAX_S))
+    }
 }
 
 fn now_ns() -> i64 {
@@ -173,7 +193,7 @@ impl Hosted {
             mode: scenario.mode.unwrap_or_default(),
             clock: scenario.clock.unwrap_or_default(),
             real_time_factor: scenario.real_time_factor.unwrap_or(1.0),
-            watchdog: Duration::from_secs_f64(scenario.watchdog_timeout.unwrap_or(DEFAULT_WATCHDOG_S)),
+            watchdog: seconds(scenario.watchdog_timeout.unwrap_or(DEFAULT_WATCHDOG_S)),
             scenario,
             status: Status::Running,
             fault: None,
@@ -194,8 +214,11 @@ impl Hosted {
             commands_rejected: 0,
             late_steps: 0,
             steps_taken: 0,
+            steps_pending: 0,
+            panic_at_step: None,
             recording: None,
             recording_lost_before: 0,
+            recording_error: None,
             driven: false,
             rtf: RtfMeter::new(Instant::now()),
         })
@@ -212,6 +235,7 @@ impl Hosted {
     /// Start recording into `rec`: the current state is its first message.
     pub fn start_recording(&mut self, rec: Recording) {
         self.recording = Some(rec);
+        self.recording_error = None;
         let state = self.state_message();
         self.record(Topic::State, state.encode_to_vec());
     }
@@ -226,7 +250,16 @@ impl Hosted {
     }
 
     pub fn recording(&self) -> Option<&Recording> {
-        self.recording.as_ref()
+        self.recording.as_ref().filter(|r| r.ended().is_none())
+    }
+
+    /// A recording the recorder ended (a write error, a full disk, its size or duration
+    /// limit) stops here: the status says why and an event is published.
+    fn check_recording(&mut self, out: &mut StepOutput) {
+        let Some(why) = self.recording.as_ref().and_then(Recording::ended) else { return };
+        drop(self.take_recording());
+        self.recording_error = Some(why.clone());
+        out.events.push(self.event(EventKind::Recording, why, "failed"));
     }
 
     fn record(&mut self, topic: Topic, data: Vec<u8>) {
@@ -275,12 +308,88 @@ impl Hosted {
 
     /// Wall-clock period of one step at the target real-time factor.
     pub fn period(&self) -> Duration {
-        Duration::from_secs_f64(1.0 / (f64::from(self.sim.step_hz()) * self.real_time_factor))
+        seconds(1.0 / (f64::from(self.sim.step_hz()) * self.real_time_factor))
     }
 
-    /// Whether the scheduler paces this simulation (else steps come from commands/requests).
-    pub fn is_scheduled(&self) -> bool {
+    /// Whether the simulation advances on its own clock (realtime or fast, running).
+    pub fn runs_on_clock(&self) -> bool {
         self.status == Status::Running && self.clock != ClockMode::Lockstep
+    }
+
+    /// Whether the scheduler has work for it: its clock, or the steps of a step request.
+    pub fn is_scheduled(&self) -> bool {
+        self.runs_on_clock() || self.steps_pending > 0
+    }
+
+    /// Steps of a step request not taken yet.
+    pub fn steps_pending(&self) -> u64 {
+        self.steps_pending
+    }
+
+    /// Accept a step request of `steps` steps (a paused or lockstep simulation, no request
+    /// in progress); the scheduler then takes them through [`Hosted::step_pending`]. The error
+    /// says why not.
+    pub fn request_steps(&mut self, steps: u64) -> Result<(), String> {
+        let id = &self.id;
+        if self.runs_on_clock() {
+            return Err(format!(
+                "simulation {id} is running on its clock; pause it (or use the lockstep clock) to step it"
+            ));
+        }
+        if self.status == Status::Faulted {
+            return Err(format!("simulation {id} is faulted; reset it first"));
+        }
+        if self.steps_pending > 0 {
+            return Err(format!(
+                "simulation {id} is still taking a step request ({} steps left); wait for it, or pause to cancel it",
+                self.steps_pending
+            ));
+        }
+        self.steps_pending = steps;
+        Ok(())
+    }
+
+    /// Cancel a step request in progress; returns how many of its steps were not taken.
+    pub fn cancel_steps(&mut self) -> u64 {
+        std::mem::take(&mut self.steps_pending)
+    }
+
+    /// One step of a step request. In lockstep every state is published; a paused
+    /// simulation publishes only the state after the request's last step (and every event).
+    /// A fault ends the request.
+    pub fn step_pending(&mut self, now: Instant) -> StepOutput {
+        if self.steps_pending == 0 {
+            return StepOutput::default();
+        }
+        self.steps_pending -= 1;
+        let mut out = self.step(now);
+        if self.status == Status::Faulted {
+            self.steps_pending = 0;
+        }
+        if self.clock != ClockMode::Lockstep {
+            if self.steps_pending == 0 {
+                if out.state.is_none() {
+                    out.state = Some(self.state_message().into());
+                }
+            } else {
+                out.state = None;
+            }
+        }
+        out
+    }
+
+    /// Fault the simulation for a reason outside the model (a panic in its step, a failed
+    /// publication): it stops stepping, its status and an event say why, a reset clears it.
+    pub fn fault_internal(&mut self, why: &str) -> StepOutput {
+        self.status = Status::Faulted;
+        self.steps_pending = 0;
+        let msg = format!("simulation faulted: internal error: {why}");
+        self.fault = Some(msg.clone());
+        let mut out = StepOutput::default();
+        out.events.push(self.event(EventKind::Fault, msg, "internal"));
+        out.state = Some(self.state_message().into());
+        self.record_out(&out);
+        out
     }
 
     pub fn wire_status(&self) -> SimStatus {
@@ -498,6 +607,9 @@ impl Hosted {
         if self.status == Status::Faulted {
             return out;
         }
+        if self.panic_at_step.is_some_and(|k| self.sim.state().step >= k) {
+            panic!("failpoint step-panic at step {}", self.sim.state().step);
+        }
         let result = if self.mode == RunMode::Server {
             self.sim.step()
         } else {
@@ -514,6 +626,7 @@ impl Hosted {
             out.events.push(self.event(EventKind::Fault, msg, ""));
             out.state = Some(self.state_message().into());
             self.record_out(&out);
+            self.check_recording(&mut out);
             return out;
         }
         self.steps_taken += 1;
@@ -526,6 +639,7 @@ impl Hosted {
             out.state = Some(self.state_message().into());
         }
         self.record_out(&out);
+        self.check_recording(&mut out);
         out
     }
 
@@ -617,11 +731,18 @@ impl Hosted {
             publish_hz: self.scenario.rates.publish_hz,
             scenario_json: String::new(),
             fault: self.fault.clone().unwrap_or_default(),
-            recording: self.recording.as_ref().map(Recording::name).unwrap_or_default(),
+            recording: self.recording().map(Recording::name).unwrap_or_default(),
             recording_lost: self.recording_lost_before + self.recording.as_ref().map_or(0, |r| r.lost),
             replay_id: String::new(),
             replay_of: String::new(),
             state: None,
+            steps_pending: self.steps_pending,
+            recording_error: self
+                .recording
+                .as_ref()
+                .and_then(Recording::ended)
+                .or_else(|| self.recording_error.clone())
+                .unwrap_or_default(),
         }
     }
 }

@@ -10,6 +10,7 @@ pub mod bus;
 pub mod config;
 pub mod cpu_latency;
 pub mod hosted;
+pub mod http_listener;
 pub use usm_proto::keys;
 pub mod record;
 pub mod registry;

@@ -181,6 +181,11 @@ pub struct SessionFile {
     /// Losses already written into the file as an event.
     loss_written: u64,
     sim_id: String,
+    /// Message bytes written (uncompressed), for the size limit.
+    bytes: u64,
+    /// Log times of the first and the last message, for the duration limit.
+    first_log_ns: Option<u64>,
+    last_log_ns: u64,
 }
 
 impl std::fmt::Debug for SessionFile {
@@ -195,7 +200,9 @@ impl SessionFile {
         let p = path.display().to_string();
         let io = |source| RecordError::Io { path: p.clone(), source };
         let mc = |source| RecordError::Mcap { path: p.clone(), source };
-        let file = File::create(path).map_err(io)?;
+        // Never through a link, never over an existing file: a name that exists (a symlink an
+        // attacker left in the record directory included) is an error, not a target.
+        let file = std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(io)?;
         let options = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(CHUNK_BYTES))
@@ -248,7 +255,20 @@ impl SessionFile {
             unflushed: false,
             loss_written: 0,
             sim_id: info.sim_id.clone(),
+            bytes: 0,
+            first_log_ns: None,
+            last_log_ns: 0,
         })
+    }
+
+    /// Message bytes written so far (before compression).
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+
+    /// Simulated time the file spans so far [ns].
+    pub fn span_ns(&self) -> u64 {
+        self.first_log_ns.map_or(0, |f| self.last_log_ns.saturating_sub(f))
     }
 
     pub fn path(&self) -> &Path {
@@ -269,6 +289,9 @@ impl SessionFile {
         };
         self.writer.write_to_known_channel(&header, data).map_err(|e| self.mcap_err(e))?;
         self.unflushed = true;
+        self.bytes = self.bytes.saturating_add(data.len() as u64);
+        self.first_log_ns.get_or_insert(log_ns);
+        self.last_log_ns = log_ns;
         Ok(())
     }
 
@@ -409,10 +432,69 @@ impl SessionFile {
 }
 
 enum Job {
-    Open { id: u64, file: Box<SessionFile> },
-    Message { id: u64, topic: Topic, log_ns: u64, publish_ns: u64, data: Vec<u8>, lost: u64 },
-    Close { id: u64, done: std::sync::mpsc::Sender<Result<(), String>> },
+    Open {
+        id: u64,
+        file: Box<SessionFile>,
+        limits: RecordingLimits,
+        ended: Arc<Ended>,
+    },
+    Message {
+        id: u64,
+        topic: Topic,
+        log_ns: u64,
+        publish_ns: u64,
+        data: Vec<u8>,
+        lost: u64,
+    },
+    /// Finish the file (summary and index); `done` is told the result when someone waits.
+    Close {
+        id: u64,
+        done: Option<std::sync::mpsc::Sender<Result<(), String>>>,
+    },
+    /// Drop the file and remove it (a create that failed after opening it).
+    Discard {
+        id: u64,
+    },
     Stop,
+}
+
+/// The most one recording may hold; reaching either ends it cleanly (summary and index),
+/// with an event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecordingLimits {
+    /// Message bytes (before compression).
+    pub max_bytes: u64,
+    /// Simulated time the file spans [ns].
+    pub max_span_ns: u64,
+}
+
+impl Default for RecordingLimits {
+    fn default() -> Self {
+        Self { max_bytes: u64::MAX, max_span_ns: u64::MAX }
+    }
+}
+
+/// Why a recording ended on the recorder's side (a write error, a limit), set once by the
+/// recorder thread and read by the simulation at its next step and in its status.
+#[derive(Debug, Default)]
+pub struct Ended(Mutex<Option<String>>);
+
+impl Ended {
+    fn set(&self, why: String) {
+        self.0.lock().get_or_insert(why);
+    }
+
+    pub fn get(&self) -> Option<String> {
+        self.0.lock().clone()
+    }
+}
+
+/// Recordings that ended on an error since the server started (`/metrics`).
+static FAILURES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Recordings that ended on a write error since the server started.
+pub fn recording_failures() -> u64 {
+    FAILURES.load(std::sync::atomic::Ordering::Relaxed)
 }
 
 /// The recorder thread and its queue.
@@ -432,10 +514,18 @@ impl Recorder {
 
     /// Hand a created session file to the recorder thread.
     pub fn attach(&self, file: SessionFile) -> Result<Recording, RecordError> {
+        self.attach_limited(file, RecordingLimits::default())
+    }
+
+    /// Hand a created session file to the recorder thread, with limits.
+    pub fn attach_limited(&self, file: SessionFile, limits: RecordingLimits) -> Result<Recording, RecordError> {
         let id = self.next_id.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let path = file.path().to_owned();
-        self.tx.send(Job::Open { id, file: Box::new(file) }).map_err(|_| RecordError::Stopped)?;
-        Ok(Recording { id, path, tx: self.tx.clone(), lost: 0, blocking: false })
+        let ended = Arc::new(Ended::default());
+        self.tx
+            .send(Job::Open { id, file: Box::new(file), limits, ended: ended.clone() })
+            .map_err(|_| RecordError::Stopped)?;
+        Ok(Recording { id, path, tx: self.tx.clone(), lost: 0, blocking: false, ended, closed: false })
     }
 
     /// Like [`Recorder::attach`], but recording waits for queue space instead of dropping
@@ -455,7 +545,8 @@ impl Recorder {
     }
 }
 
-/// A simulation's handle on its open recording.
+/// A simulation's handle on its open recording. Dropping it finishes the file (without
+/// waiting); [`Recording::close`] waits; [`Recording::discard`] removes it.
 #[derive(Debug)]
 pub struct Recording {
     id: u64,
@@ -464,6 +555,8 @@ pub struct Recording {
     /// Messages dropped because the queue was full.
     pub lost: u64,
     blocking: bool,
+    ended: Arc<Ended>,
+    closed: bool,
 }
 
 impl Recording {
@@ -474,6 +567,11 @@ impl Recording {
     /// The file name (what REST lists and serves).
     pub fn name(&self) -> String {
         self.path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+    }
+
+    /// Why the recorder ended this recording (a write error, a limit reached), if it did.
+    pub fn ended(&self) -> Option<String> {
+        self.ended.get()
     }
 
     /// Queue a message without blocking; a full queue drops it and counts the loss.
@@ -492,45 +590,108 @@ impl Recording {
     }
 
     /// Finish the file (summary, index) and wait for it, at most `timeout`.
-    pub fn close(self, timeout: Duration) -> Result<(), String> {
+    pub fn close(mut self, timeout: Duration) -> Result<(), String> {
+        self.closed = true;
         let (done_tx, done_rx) = std::sync::mpsc::channel();
-        self.tx.send(Job::Close { id: self.id, done: done_tx }).map_err(|_| "the recorder has stopped".to_owned())?;
-        done_rx
-            .recv_timeout(timeout)
-            .map_err(|_| format!("{}: not finished within {timeout:?}", self.path.display()))?
+        self.tx
+            .send(Job::Close { id: self.id, done: Some(done_tx) })
+            .map_err(|_| "the recorder has stopped".to_owned())?;
+        done_rx.recv_timeout(timeout).map_err(|_| format!("{}: not finished within {timeout:?}", self.name()))?
+    }
+
+    /// Remove the file: the session it was opened for never started.
+    pub fn discard(mut self) {
+        self.closed = true;
+        let _ = self.tx.send(Job::Discard { id: self.id });
     }
 }
 
+impl Drop for Recording {
+    fn drop(&mut self) {
+        if !self.closed {
+            // Never blocks: a full queue or a stopped recorder means shutdown finishes it.
+            let _ = self.tx.try_send(Job::Close { id: self.id, done: None });
+        }
+    }
+}
+
+/// An open file on the recorder's side.
+struct Open {
+    file: Box<SessionFile>,
+    limits: RecordingLimits,
+    ended: Arc<Ended>,
+}
+
 fn run(rx: &Receiver<Job>) {
-    let mut files: HashMap<u64, Box<SessionFile>> = HashMap::new();
+    let mut files: HashMap<u64, Open> = HashMap::new();
     let mut failed: HashMap<u64, String> = HashMap::new();
+    // A file is ended (by an error or a limit) where it happens; the simulation hears of it
+    // through `Ended` and stops recording at its next step.
+    let fail = |failed: &mut HashMap<u64, String>, id: u64, open: &Open, why: String| {
+        tracing::error!("recording {}: {why}; this recording stops", open.file.path().display());
+        FAILURES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let name = open.file.path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        open.ended.set(format!("recording {name} failed: {}", scrub_path(&why, open.file.path())));
+        failed.insert(id, why);
+    };
     loop {
         let job = rx.recv_timeout(FLUSH_INTERVAL / 4);
         let now = Instant::now();
         match job {
-            Ok(Job::Open { id, file }) => {
-                files.insert(id, file);
+            Ok(Job::Open { id, file, limits, ended }) => {
+                files.insert(id, Open { file, limits, ended });
             }
             Ok(Job::Message { id, topic, log_ns, publish_ns, data, lost }) => {
-                if let Some(f) = files.get_mut(&id) {
-                    if let Err(e) = f.write(topic, log_ns, publish_ns, &data, lost) {
-                        tracing::error!("recording: {e}; this recording stops");
-                        failed.insert(id, e.to_string());
+                if let Some(open) = files.get_mut(&id) {
+                    if let Err(e) = open.file.write(topic, log_ns, publish_ns, &data, lost) {
+                        fail(&mut failed, id, open, e.to_string());
                         files.remove(&id);
+                    } else if open.file.bytes() >= open.limits.max_bytes
+                        || open.file.span_ns() >= open.limits.max_span_ns
+                    {
+                        let why = if open.file.bytes() >= open.limits.max_bytes {
+                            format!("reached its size limit of {} bytes", open.limits.max_bytes)
+                        } else {
+                            format!("reached its duration limit of {} s", open.limits.max_span_ns as f64 * 1e-9)
+                        };
+                        if let Some(open) = files.remove(&id) {
+                            let name = open.file.path().file_name().map(|n| n.to_string_lossy().into_owned());
+                            let name = name.unwrap_or_default();
+                            match open.file.finish() {
+                                Ok(()) => {
+                                    tracing::info!("recording {name} {why}: closed");
+                                    open.ended.set(format!("recording {name} {why}: closed with its index"));
+                                }
+                                Err(e) => open.ended.set(format!("recording {name} {why}; closing it failed: {e}")),
+                            }
+                            failed.insert(id, why);
+                        }
                     }
                 }
             }
             Ok(Job::Close { id, done }) => {
                 let result = match files.remove(&id) {
-                    Some(f) => f.finish().map_err(|e| e.to_string()),
+                    Some(open) => open.file.finish().map_err(|e| e.to_string()),
                     None => Err(failed.remove(&id).unwrap_or_else(|| "no such open recording".into())),
                 };
-                let _ = done.send(result);
+                if let Some(done) = done {
+                    let _ = done.send(result);
+                }
+            }
+            Ok(Job::Discard { id }) => {
+                if let Some(open) = files.remove(&id) {
+                    let path = open.file.path().to_owned();
+                    drop(open);
+                    if let Err(e) = std::fs::remove_file(&path) {
+                        tracing::warn!("removing {}: {e}", path.display());
+                    }
+                }
+                failed.remove(&id);
             }
             Ok(Job::Stop) | Err(RecvTimeoutError::Disconnected) => {
-                for (_, f) in files.drain() {
-                    let path = f.path().display().to_string();
-                    if let Err(e) = f.finish() {
+                for (_, open) in files.drain() {
+                    let path = open.file.path().display().to_string();
+                    if let Err(e) = open.file.finish() {
                         tracing::error!("finishing {path}: {e}");
                     } else {
                         tracing::info!("recording closed: {path}");
@@ -540,14 +701,30 @@ fn run(rx: &Receiver<Job>) {
             }
             Err(RecvTimeoutError::Timeout) => {}
         }
-        for (id, f) in &mut files {
-            if let Err(e) = f.flush_if_due(now) {
-                tracing::error!("recording: {e}");
-                failed.insert(*id, e.to_string());
+        let mut broken = Vec::new();
+        for (id, open) in &mut files {
+            if let Err(e) = open.file.flush_if_due(now) {
+                broken.push((*id, e.to_string()));
             }
         }
-        files.retain(|id, _| !failed.contains_key(id));
+        for (id, why) in broken {
+            if let Some(open) = files.remove(&id) {
+                fail(&mut failed, id, &open, why);
+            }
+        }
     }
+}
+
+/// An error text without the server's directories: only the file's name stays.
+pub fn scrub_path(text: &str, path: &Path) -> String {
+    let mut out = text.to_owned();
+    if let Some(dir) = path.parent() {
+        let dir = dir.display().to_string();
+        if !dir.is_empty() {
+            out = out.replace(&format!("{dir}/"), "");
+        }
+    }
+    out
 }
 
 #[cfg(test)]
@@ -578,8 +755,22 @@ mod tests {
         let file = SessionFile::create(&path, &info, model).unwrap();
         // A queue of 2 with nobody draining it yet: the open job and one message fit.
         let (tx, rx) = sync_channel(2);
-        tx.send(Job::Open { id: 1, file: Box::new(file) }).unwrap();
-        let mut rec = Recording { id: 1, path: path.clone(), tx, lost: 0, blocking: false };
+        tx.send(Job::Open {
+            id: 1,
+            file: Box::new(file),
+            limits: RecordingLimits::default(),
+            ended: Default::default(),
+        })
+        .unwrap();
+        let mut rec = Recording {
+            id: 1,
+            path: path.clone(),
+            tx,
+            lost: 0,
+            blocking: false,
+            ended: Default::default(),
+            closed: true,
+        };
         let ev = |k: u64| v1::Event { step: k, message: format!("event {k}"), ..Default::default() }.encode_to_vec();
         rec.record(Topic::Events, 0, 1, ev(0));
         rec.record(Topic::Events, 10, 2, ev(1));

@@ -24,10 +24,15 @@ use crate::keys;
 use crate::record::{utc_stamp, wall_ns, Recorder, Recording, SessionFile, SessionInfo};
 use crate::scheduler::Scheduler;
 
+/// Told how a step request ended: the simulation's info after its last step, or why it
+/// was cancelled. Called once, by whoever publishes the request's last state, after it.
+pub type StepDone = Box<dyn FnOnce(Result<v1::SimInfo, String>) + Send>;
+
 /// One hosted simulation with its bus handles.
 #[derive(Debug)]
 pub struct Entry {
     pub id: String,
+    server_id: Arc<str>,
     pub hosted: Mutex<Hosted>,
     state_pub: zenoh::pubsub::Publisher<'static>,
     events_pub: zenoh::pubsub::Publisher<'static>,
@@ -37,6 +42,9 @@ pub struct Entry {
     /// Whether the worker currently holds it in its queue; read and written under
     /// `hosted`'s lock so that resume and the worker agree.
     pub queued: AtomicBool,
+    /// Bumped to queue the simulation again while it is queued (its worker then drops the
+    /// older place): after a rate change, the next deadline is one new period away.
+    pub generation: AtomicU64,
     pub deleted: AtomicBool,
     /// What was produced and not yet published, in the order it was produced: the scheduler
     /// publishes a burst's states after the burst, and anyone else publishing for this
@@ -46,6 +54,19 @@ pub struct Entry {
     /// Held by whoever is publishing the outbox, across the puts (not `outbox` itself: a
     /// worker queueing a step must never wait for Zenoh).
     publishing: Mutex<()>,
+    /// Who waits for the step request in progress (REST handlers, Zenoh queries); only
+    /// changed under `hosted`'s lock.
+    step_waiters: Mutex<Waiters>,
+}
+
+/// The waiters of a step request (a newtype for `Debug`).
+#[derive(Default)]
+struct Waiters(Vec<StepDone>);
+
+impl std::fmt::Debug for Waiters {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} waiter(s)", self.0.len())
+    }
 }
 
 /// Most outputs an outbox keeps: past it the oldest state without events is dropped (the
@@ -53,25 +74,38 @@ pub struct Entry {
 const MAX_OUTBOX: usize = 256;
 
 /// The outputs of one simulation not yet published: first in, first out, bounded by
-/// [`MAX_OUTBOX`] for states (an output that carries events is never dropped).
-#[derive(Debug, Default)]
-struct Outbox(Vec<StepOutput>);
+/// [`MAX_OUTBOX`] for states (an output that carries events is never dropped); and the
+/// step requests that ended, answered after the outputs queued before them.
+#[derive(Default)]
+struct Outbox {
+    outputs: Vec<StepOutput>,
+    answers: Vec<Answer>,
+}
+
+/// A step request's waiter with what it is to be told.
+type Answer = (StepDone, Result<v1::SimInfo, String>);
+
+impl std::fmt::Debug for Outbox {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Outbox").field("outputs", &self.outputs.len()).field("answers", &self.answers.len()).finish()
+    }
+}
 
 impl Outbox {
     fn push(&mut self, out: StepOutput) {
         if out.is_empty() {
             return;
         }
-        if self.0.len() >= MAX_OUTBOX {
-            if let Some(i) = self.0.iter().position(|o| o.events.is_empty()) {
-                self.0.remove(i);
+        if self.outputs.len() >= MAX_OUTBOX {
+            if let Some(i) = self.outputs.iter().position(|o| o.events.is_empty()) {
+                self.outputs.remove(i);
             }
         }
-        self.0.push(out);
+        self.outputs.push(out);
     }
 
-    fn take(&mut self) -> Vec<StepOutput> {
-        std::mem::take(&mut self.0)
+    fn take(&mut self) -> (Vec<StepOutput>, Vec<Answer>) {
+        (std::mem::take(&mut self.outputs), std::mem::take(&mut self.answers))
     }
 }
 
@@ -82,11 +116,35 @@ impl Entry {
         self.outbox.lock().push(out);
     }
 
+    /// Answer the waiters of the step request in progress (after the outputs queued so far);
+    /// call it with `hosted` locked.
+    pub fn answer_steps(&self, result: &Result<v1::SimInfo, String>) {
+        let waiters = std::mem::take(&mut self.step_waiters.lock().0);
+        if waiters.is_empty() {
+            return;
+        }
+        let mut outbox = self.outbox.lock();
+        for w in waiters {
+            outbox.answers.push((w, result.clone()));
+        }
+    }
+
+    /// What the step request in progress ended with, for [`Entry::answer_steps`]: the info.
+    pub fn info_of(&self, h: &Hosted) -> v1::SimInfo {
+        h.info(&self.server_id)
+    }
+
+    /// Whether anything is queued for publication (outputs or answers).
+    pub fn has_output(&self) -> bool {
+        let o = self.outbox.lock();
+        !o.outputs.is_empty() || !o.answers.is_empty()
+    }
+
     /// Publish everything queued, in order.
     pub fn flush(&self) {
         // Two flushes never interleave their messages.
         let _publishing = self.publishing.lock();
-        let outbox = self.outbox.lock().take();
+        let (outbox, answers) = self.outbox.lock().take();
         for out in outbox {
             if let Some(s) = out.state {
                 if let Err(e) = self.state_pub.put(s.into_encoded()).wait() {
@@ -96,6 +154,9 @@ impl Entry {
             for ev in out.events {
                 self.put_event(&ev);
             }
+        }
+        for (done, result) in answers {
+            done(result);
         }
     }
 
@@ -127,19 +188,20 @@ pub enum RegistryError {
     Limit { what: &'static str, field: &'static str, limit: String },
     #[error("{0}")]
     Conflict(String),
+    #[error("{0}")]
+    Forbidden(String),
     #[error("zenoh: {0}")]
     Bus(String),
     #[error("recording: {0}")]
     Recording(String),
 }
 
-/// A control operation.
+/// A control operation (steps are [`Registry::step`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Control {
     Pause,
     Resume,
     Reset,
-    Step(u32),
     SetRealTimeFactor(f64),
 }
 
@@ -162,6 +224,8 @@ pub struct Registry {
     pub record_dir: PathBuf,
     /// Replays started over REST, by their simulation id.
     pub replays: Mutex<BTreeMap<String, crate::replay::Replay>>,
+    /// Test failpoints (`USMD_FAILPOINTS`), none in normal use.
+    pub failpoints: crate::config::Failpoints,
 }
 
 /// The scenario field that says how many links a robot has, for errors about its size.
@@ -170,6 +234,18 @@ fn links_field(scenario: &Scenario) -> &'static str {
         "links.count"
     } else {
         "links"
+    }
+}
+
+/// The metadata of a recording of the record directory: a regular file, not a link (a link
+/// there could point anywhere on the server).
+pub fn recording_file(path: &std::path::Path, name: &str) -> Result<std::fs::Metadata, RegistryError> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => {
+            Err(RegistryError::Forbidden(format!("recording {name} is a symbolic link; only regular files are served")))
+        }
+        Ok(m) if m.is_file() => Ok(m),
+        Ok(_) | Err(_) => Err(RegistryError::NotFound(format!("recording {name}"))),
     }
 }
 
@@ -199,14 +275,17 @@ impl Registry {
             recorder,
             record_dir,
             replays: Mutex::new(BTreeMap::new()),
+            failpoints: crate::config::Failpoints::default(),
         }
     }
 
     /// Open a new session file for a hosted simulation, named by its id and the UTC time.
     fn open_recording(&self, h: &Hosted) -> Result<Recording, RegistryError> {
         let dir = &self.record_dir;
-        std::fs::create_dir_all(dir)
-            .map_err(|e| RegistryError::Recording(format!("record directory {}: {e}", dir.display())))?;
+        std::fs::create_dir_all(dir).map_err(|e| {
+            tracing::error!("record directory {}: {e}", dir.display());
+            RegistryError::Recording(format!("the record directory cannot be created: {e}"))
+        })?;
         let stamp = utc_stamp(wall_ns() / 1_000_000_000);
         let mut path = dir.join(format!("{}-{stamp}.mcap", h.id));
         let mut k = 2;
@@ -220,9 +299,12 @@ impl Registry {
             scenario_json: h.scenario.to_json(),
             step_hz: h.sim().step_hz(),
         };
-        let file = SessionFile::create(&path, &info, h.sim().model().clone())
-            .map_err(|e| RegistryError::Recording(e.to_string()))?;
-        self.recorder.attach(file).map_err(|e| RegistryError::Recording(e.to_string()))
+        // The details (with the server's paths) go to the log; the answer names the file only.
+        let file = SessionFile::create(&path, &info, h.sim().model().clone()).map_err(|e| {
+            tracing::error!("opening a recording: {e}");
+            RegistryError::Recording(crate::record::scrub_path(&e.to_string(), &path))
+        })?;
+        self.recorder.attach_limited(file, self.limits.recording()).map_err(|e| RegistryError::Recording(e.to_string()))
     }
 
     /// Start recording a running simulation; returns the file name.
@@ -310,6 +392,7 @@ impl Registry {
         let id = format!("{}-{n}", self.server_id);
         let record = scenario.record == Some(true);
         let mut hosted = Hosted::new(id.clone(), scenario)?;
+        hosted.panic_at_step = self.failpoints.step_panic_of(&hosted.scenario.name);
         if let Some(max) = l.max_message_bytes {
             let largest = hosted.info(&self.server_id).encoded_len().max(hosted.state_message().encoded_len());
             if largest > max {
@@ -322,33 +405,42 @@ impl Registry {
                 });
             }
         }
-        if record {
-            let rec = self.open_recording(&hosted)?;
-            hosted.start_recording(rec);
-        }
         let bus = |e: zenoh::Error| RegistryError::Bus(e.to_string());
         // Not express: at hundreds of simulations, batching is what keeps the bus cheap.
         let state_pub = self.session.declare_publisher(keys::state(&id)).wait().map_err(bus)?;
         let events_pub = self.session.declare_publisher(keys::events(&id)).wait().map_err(bus)?;
         let token = self.session.liveliness().declare_token(keys::sim_root(&id)).wait().map_err(bus)?;
+        // Opened last of what can fail before the simulation is in the map; removed again
+        // if it does not get there, so that a failed create leaves no file behind.
+        if record {
+            let rec = self.open_recording(&hosted)?;
+            hosted.start_recording(rec);
+        }
         let scheduled = hosted.is_scheduled();
         let created = hosted.event(EventKind::Created, format!("created from scenario {:?}", hosted.scenario.name), "");
         hosted.record_event(&created);
         let entry = Arc::new(Entry {
             id: id.clone(),
+            server_id: Arc::from(self.server_id.as_str()),
             hosted: Mutex::new(hosted),
             state_pub,
             events_pub,
             _token: token,
             worker: self.scheduler.pick_worker(),
             queued: AtomicBool::new(false),
+            generation: AtomicU64::new(0),
             deleted: AtomicBool::new(false),
             outbox: Mutex::new(Outbox::default()),
             publishing: Mutex::new(()),
+            step_waiters: Mutex::new(Waiters::default()),
         });
         {
             let mut sims = self.sims.write();
             if sims.len() >= l.max_sims {
+                drop(sims);
+                if let Some(rec) = entry.hosted.lock().take_recording() {
+                    rec.discard();
+                }
                 return Err(RegistryError::Limit {
                     what: "simulations per server",
                     field: "",
@@ -381,6 +473,9 @@ impl Registry {
             let mut h = entry.hosted.lock();
             let ev = h.event(EventKind::Deleted, "deleted", "");
             h.record_event(&ev);
+            if h.cancel_steps() > 0 {
+                entry.answer_steps(&Err(format!("simulation {id} was deleted during the step request")));
+            }
             (ev, h.take_recording())
         };
         entry.publish_event(ev);
@@ -394,76 +489,77 @@ impl Registry {
         Ok(())
     }
 
-    /// Pause, resume, reset, step or change the rate; returns the info afterwards.
+    /// Pause, resume, reset or change the rate; returns the info afterwards. Pause, resume
+    /// and reset cancel a step request in progress (its waiters are told). Bounded work:
+    /// one lock of one simulation, no step.
     pub fn control(&self, id: &str, op: Control) -> Result<v1::SimInfo, RegistryError> {
         let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
         let now = Instant::now();
         let mut h = entry.hosted.lock();
         let mut out = StepOutput::default();
-        match op {
+        let cancelled_by = match op {
             Control::Pause => {
                 out.events.extend(h.pause());
-                h.record_out(&out);
+                Some("pause")
             }
             Control::Resume => {
                 out.events.extend(h.resume(now));
-                h.record_out(&out);
-                if h.is_scheduled() && !entry.queued.swap(true, Ordering::AcqRel) {
-                    self.scheduler.schedule(entry.clone());
-                }
+                Some("resume")
             }
             Control::Reset => {
                 out.events.push(h.reset());
                 out.state = Some(h.state_message().into());
-                h.record_out(&out);
-                if h.is_scheduled() && !entry.queued.swap(true, Ordering::AcqRel) {
-                    self.scheduler.schedule(entry.clone());
-                }
-            }
-            Control::Step(k) => {
-                if h.is_scheduled() {
-                    return Err(RegistryError::Conflict(format!(
-                        "simulation {id} is running on its clock; pause it (or use the lockstep clock) to step it"
-                    )));
-                }
-                if h.status == crate::hosted::Status::Faulted {
-                    return Err(RegistryError::Conflict(format!("simulation {id} is faulted; reset it first")));
-                }
-                if k == 0 || k > MAX_STEPS_PER_REQUEST {
-                    return Err(RegistryError::Limit {
-                        what: "steps per request",
-                        field: "steps",
-                        limit: format!("1..={MAX_STEPS_PER_REQUEST}"),
-                    });
-                }
-                for _ in 0..k {
-                    let o = h.step(now);
-                    // Publish every state of a lockstep run; when paused, only the last.
-                    if h.clock == usm_core::scenario::ClockMode::Lockstep {
-                        drop(h);
-                        entry.publish(o);
-                        h = entry.hosted.lock();
-                    } else {
-                        out.events.extend(o.events);
-                    }
-                    if h.status == crate::hosted::Status::Faulted {
-                        break;
-                    }
-                }
-                if h.clock != usm_core::scenario::ClockMode::Lockstep {
-                    out.state = Some(h.state_message().into());
-                }
+                Some("reset")
             }
             Control::SetRealTimeFactor(rtf) => {
                 out.events.push(h.set_real_time_factor(rtf)?);
-                h.record_out(&out);
+                None
+            }
+        };
+        h.record_out(&out);
+        entry.enqueue(out);
+        if let Some(what) = cancelled_by {
+            let left = h.cancel_steps();
+            if left > 0 {
+                entry.answer_steps(&Err(format!("the step request was cancelled by {what} with {left} steps left")));
+            }
+        }
+        if h.is_scheduled() {
+            if !entry.queued.swap(true, Ordering::AcqRel) {
+                self.scheduler.schedule(entry.clone());
+            } else if matches!(op, Control::SetRealTimeFactor(_)) {
+                // Its next deadline was computed with the old period (up to 1000 s away).
+                entry.generation.fetch_add(1, Ordering::AcqRel);
+                self.scheduler.schedule(entry.clone());
             }
         }
         let info = h.info(&self.server_id);
-        entry.enqueue(out);
         drop(h);
         entry.flush();
         Ok(info)
+    }
+
+    /// Take `steps` steps of a paused or lockstep simulation. The steps are work for the
+    /// scheduler, which takes them one per turn between the other simulations' steps, so
+    /// that no caller and no lock waits for them; `done` is told the info after the last
+    /// step (after its state was published), or why the request was cancelled (pause,
+    /// resume, reset, delete). A request that cannot start is refused here.
+    pub fn step(&self, id: &str, steps: u32, done: StepDone) -> Result<(), RegistryError> {
+        if steps == 0 || steps > MAX_STEPS_PER_REQUEST {
+            return Err(RegistryError::Limit {
+                what: "steps per request",
+                field: "steps",
+                limit: format!("1..={MAX_STEPS_PER_REQUEST}"),
+            });
+        }
+        let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
+        let mut h = entry.hosted.lock();
+        h.request_steps(u64::from(steps)).map_err(RegistryError::Conflict)?;
+        entry.step_waiters.lock().0.push(done);
+        if !entry.queued.swap(true, Ordering::AcqRel) {
+            self.scheduler.schedule(entry.clone());
+        }
+        Ok(())
     }
 
     /// Replay a recording of the record directory (`name` checked by the caller).
@@ -472,12 +568,23 @@ impl Registry {
         name: &str,
         opts: crate::replay::ReplayOptions,
     ) -> Result<(String, String, usize), RegistryError> {
-        let path = self.record_dir.join(name);
-        if !path.is_file() {
-            return Err(RegistryError::NotFound(format!("recording {name}")));
+        opts.validate()?;
+        let max = self.limits.max_replays;
+        if self.replays.lock().len() >= max {
+            return Err(RegistryError::Limit { what: "replays running at once", field: "", limit: max.to_string() });
         }
-        let rec =
-            crate::session_file::RecordedSession::read(&path).map_err(|e| RegistryError::Conflict(e.to_string()))?;
+        let path = self.record_dir.join(name);
+        let file = recording_file(&path, name)?;
+        let max_bytes = self.limits.max_replay_file_bytes;
+        if file.len() > max_bytes {
+            return Err(RegistryError::Limit {
+                what: "size of a recording to replay (a replay holds its messages in memory)",
+                field: "recording",
+                limit: format!("{max_bytes} bytes, this file {}", file.len()),
+            });
+        }
+        let rec = crate::session_file::RecordedSession::read(&path)
+            .map_err(|e| RegistryError::Conflict(crate::record::scrub_path(&e.to_string(), &path)))?;
         let opts = crate::replay::ReplayOptions { max_message_bytes: self.limits.max_message_bytes, ..opts };
         let replay = crate::replay::Replay::start(&self.session, &rec, opts).map_err(|e| match e {
             crate::replay::ReplayError::TooLarge { limit, .. } => RegistryError::Limit {
@@ -486,10 +593,15 @@ impl Registry {
                 field: "recording",
                 limit: format!("{limit} bytes"),
             },
-            e => RegistryError::Conflict(e.to_string()),
+            crate::replay::ReplayError::Option(se) => RegistryError::Scenario(se),
+            e => RegistryError::Conflict(crate::record::scrub_path(&e.to_string(), &path)),
         })?;
         let out = (replay.sim_id.clone(), replay.replay_id.clone(), replay.messages);
-        self.replays.lock().insert(replay.sim_id.clone(), replay);
+        let mut replays = self.replays.lock();
+        if replays.len() >= max {
+            return Err(RegistryError::Limit { what: "replays running at once", field: "", limit: max.to_string() });
+        }
+        replays.insert(replay.sim_id.clone(), replay);
         Ok(out)
     }
 
@@ -534,10 +646,10 @@ mod tests {
         o.push(StepOutput::default());
         o.push(StepOutput { state: None, events: vec![v1::Event { message: "paused".into(), ..Default::default() }] });
         o.push(state(2));
-        let out = o.take();
+        let (out, _) = o.take();
         assert_eq!(steps(&out), [1, u64::MAX, 2]);
         assert_eq!(out[1].events[0].message, "paused");
-        assert!(o.take().is_empty());
+        assert!(o.take().0.is_empty());
     }
 
     #[test]
@@ -548,7 +660,7 @@ mod tests {
         for k in 1..=(MAX_OUTBOX as u64 + 10) {
             o.push(state(k));
         }
-        let out = o.take();
+        let (out, _) = o.take();
         assert_eq!(out.len(), MAX_OUTBOX);
         // The event-carrying output stays at the head and the newest MAX_OUTBOX - 1 states
         // follow it: states 1..=11 were dropped.

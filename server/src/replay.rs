@@ -42,6 +42,39 @@ pub struct ReplayOptions {
     pub max_message_bytes: Option<usize>,
 }
 
+/// The latest start or end time a replay accepts [s] (the scenario's longest duration).
+const MAX_WINDOW_S: f64 = usm_core::scenario::MAX_DURATION_S;
+
+impl ReplayOptions {
+    /// The accepted ranges, with the REST request's field names: `rate` as a real-time factor,
+    /// `start` and `end` times >= 0 within the longest duration, `end` after `start`.
+    pub fn validate(&self) -> Result<(), usm_core::ScenarioError> {
+        use usm_core::scenario::{check_real_time_factor, in_range};
+        check_real_time_factor("rate", self.rate)?;
+        if let Some(a) = self.start_s {
+            in_range("start", a, 0.0, MAX_WINDOW_S)?;
+        }
+        if let Some(b) = self.end_s {
+            in_range("end", b, 0.0, MAX_WINDOW_S)?;
+            if let Some(a) = self.start_s {
+                if b < a {
+                    return Err(usm_core::ScenarioError::Invalid {
+                        field: "end".into(),
+                        reason: format!("{b} s is before start ({a} s)"),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Nanoseconds of a validated time in seconds (within [`MAX_WINDOW_S`]).
+fn ns_of(s: f64) -> u64 {
+    // Within range after validation; `as` saturates on anything else.
+    (s.max(0.0) * 1e9) as u64
+}
+
 impl Default for ReplayOptions {
     fn default() -> Self {
         Self { rate: 1.0, looped: false, start_s: None, end_s: None, topics: Vec::new(), max_message_bytes: None }
@@ -50,10 +83,9 @@ impl Default for ReplayOptions {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
-    #[error("rate: must be a finite number > 0 and <= 10000, got {0}")]
-    Rate(f64),
-    #[error("start/end: {0}")]
-    Window(String),
+    /// A replay option out of its range; `field` is the REST request's name of it.
+    #[error("{0}")]
+    Option(#[from] usm_core::ScenarioError),
     #[error("{path}: nothing to replay ({why})")]
     Nothing { path: String, why: String },
     #[error("zenoh: {0}")]
@@ -141,14 +173,7 @@ pub fn is_replay_id(sim_id: &str) -> bool {
 impl Replay {
     /// Prepare and start a replay of `rec` on `session`.
     pub fn start(session: &zenoh::Session, rec: &RecordedSession, opts: ReplayOptions) -> Result<Self, ReplayError> {
-        if !(opts.rate.is_finite() && opts.rate > 0.0 && opts.rate <= 10_000.0) {
-            return Err(ReplayError::Rate(opts.rate));
-        }
-        if let (Some(a), Some(b)) = (opts.start_s, opts.end_s) {
-            if !(a.is_finite() && b.is_finite() && b >= a) {
-                return Err(ReplayError::Window(format!("end ({b} s) must not be before start ({a} s)")));
-            }
-        }
+        opts.validate()?;
         let path = rec.path.display().to_string();
         let ours = rec.usm_session().is_ok();
         let recorded_id = rec.sim_id().map_or_else(
@@ -168,10 +193,7 @@ impl Replay {
             opts.topics.clone()
         };
         let prefix = format!("{}/", keys::sim_root(&recorded_id));
-        let (start_ns, end_ns) = (
-            opts.start_s.map_or(0, |s| (s.max(0.0) * 1e9) as u64),
-            opts.end_s.map_or(u64::MAX, |s| (s.max(0.0) * 1e9) as u64),
-        );
+        let (start_ns, end_ns) = (opts.start_s.map_or(0, ns_of), opts.end_s.map_or(u64::MAX, ns_of));
         let mut key_names: Vec<String> = Vec::new();
         let mut key_of: HashMap<String, usize> = HashMap::new();
         let mut outs = Vec::new();
@@ -213,6 +235,17 @@ impl Replay {
                 path,
                 why: format!("no message on the topics {topics:?} in the chosen time window"),
             });
+        }
+        // A loop whose messages all have one log time would republish them as fast as the
+        // machine allows: a lap lasts at least the window's span, and that must not be zero.
+        let lap_ns = lap_ns(&outs);
+        if opts.looped && lap_ns == 0 {
+            return Err(ReplayError::Option(usm_core::ScenarioError::Invalid {
+                field: "loop".into(),
+                reason: "the chosen window holds messages of a single time: a loop needs a window \
+                         that spans time (widen start/end)"
+                    .into(),
+            }));
         }
         let bus = |e: zenoh::Error| ReplayError::Bus(e.to_string());
         let mut publishers = Vec::new();
@@ -291,7 +324,7 @@ impl Replay {
             .spawn(move || {
                 // The declarations live as long as the replay runs.
                 let _keep = (token, info_q, control_q);
-                run(&t, &outs, &publishers, &sid, &rid, looped);
+                run(&t, &outs, &publishers, &sid, &rid, looped.then_some(lap_ns));
             })
             .map_err(|e| ReplayError::Bus(e.to_string()))?;
         Ok(Self { replay_id, sim_id, recorded_id, file: path, messages, shared, thread: Some(thread) })
@@ -343,17 +376,14 @@ fn control(s: &Shared, payload: &[u8]) -> Result<(), String> {
         Ok(ControlAction::Pause) => c.paused = true,
         Ok(ControlAction::Resume) => c.paused = false,
         Ok(ControlAction::Seek) => {
-            if !req.seek_time_s.is_finite() || req.seek_time_s < 0.0 {
-                return Err(format!("seek_time_s: must be a finite time >= 0 s, got {}", req.seek_time_s));
-            }
+            usm_core::scenario::in_range("seek_time_s", req.seek_time_s, 0.0, MAX_WINDOW_S)
+                .map_err(|e| e.to_string())?;
             c.seek_s = Some(req.seek_time_s);
         }
         Ok(ControlAction::Reset) => c.restart = true,
         Ok(ControlAction::SetRealTimeFactor) => {
             let r = req.real_time_factor;
-            if !(r.is_finite() && r > 0.0 && r <= 10_000.0) {
-                return Err(format!("real_time_factor (the replay rate): must be > 0 and <= 10000, got {r}"));
-            }
+            usm_core::scenario::check_real_time_factor("real_time_factor", r).map_err(|e| e.to_string())?;
             c.rate = r;
         }
         Ok(ControlAction::Step) => return Err("a replay cannot be stepped; pause, seek or resume it".into()),
@@ -364,17 +394,28 @@ fn control(s: &Shared, payload: &[u8]) -> Result<(), String> {
     Ok(())
 }
 
+/// How long one lap of a looped replay lasts in log time: the messages' span plus their mean
+/// gap (so that the last and the first message of two laps are as far apart as the others).
+fn lap_ns(outs: &[Out]) -> u64 {
+    let (Some(first), Some(last)) = (outs.first(), outs.last()) else { return 0 };
+    let span = last.log_ns.saturating_sub(first.log_ns);
+    let gaps = u64::try_from(outs.len().saturating_sub(1)).unwrap_or(u64::MAX).max(1);
+    span.saturating_add(span / gaps)
+}
+
 fn run(
     s: &Shared,
     outs: &[Out],
     publishers: &[zenoh::pubsub::Publisher<'static>],
     sim_id: &str,
     replay_id: &str,
-    looped: bool,
+    lap_ns: Option<u64>,
 ) {
     let mut i = 0usize;
     // (wall instant, log time) that the pacing is measured from.
     let mut base: Option<(Instant, u64)> = None;
+    // When the current lap of a loop started (wall time), for its minimum length.
+    let mut lap_started = Instant::now();
     loop {
         let mut c = s.ctl.lock();
         if c.stop {
@@ -397,7 +438,14 @@ fn run(
             continue;
         }
         if i >= outs.len() {
-            if looped {
+            if let Some(lap_ns) = lap_ns {
+                // The next lap starts a whole lap (span plus one mean gap) after this one.
+                let next_lap = lap_started + crate::hosted::seconds(lap_ns as f64 * 1e-9 / c.rate);
+                if Instant::now() < next_lap {
+                    s.wake.wait_until(&mut c, next_lap);
+                    continue;
+                }
+                lap_started = Instant::now();
                 i = 0;
                 base = None;
                 continue;
@@ -419,7 +467,7 @@ fn run(
                 b
             }
         };
-        let due = t0 + Duration::from_secs_f64((o.log_ns - log0) as f64 * 1e-9 / rate);
+        let due = t0 + crate::hosted::seconds((o.log_ns - log0) as f64 * 1e-9 / rate);
         let now = Instant::now();
         if due > now {
             // Woken early by a control request: re-evaluate.

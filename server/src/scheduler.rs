@@ -87,6 +87,9 @@ enum Msg {
 struct Due {
     deadline: Instant,
     seq: u64,
+    /// The entry's schedule generation when queued: an older one is stale (the simulation
+    /// was queued again, e.g. after a rate change moved its next deadline).
+    generation: u64,
     entry: Arc<Entry>,
 }
 
@@ -201,7 +204,7 @@ impl Scheduler {
             threads.push(
                 std::thread::Builder::new()
                     .name(format!("usm-worker-{i}"))
-                    .spawn(move || run_worker(rx, out, l, busy, &ins, stop, pacing))?,
+                    .spawn(move || supervise(i, rx, out, l, busy, &ins, stop, pacing))?,
             );
             ws.push(Worker { tx, load, busy_ns, inside });
         }
@@ -279,7 +282,29 @@ pub(crate) fn join_until(t: JoinHandle<()>, deadline: Instant, what: &str) {
     }
 }
 
-fn run_worker(
+/// What a worker owns across a restart: its queue and the simulation it is working on.
+#[derive(Default)]
+struct WorkerQueue {
+    heap: BinaryHeap<Due>,
+    /// The simulation popped from the heap and not yet pushed back: if the worker panics,
+    /// this is the one it was working on.
+    current: Option<Arc<Entry>>,
+}
+
+/// Worker restarts after a panic outside a simulation's step (`/metrics`).
+static RESTARTS: AtomicU64 = AtomicU64::new(0);
+
+/// How often a worker was restarted after a panic since the server started.
+pub fn worker_restarts() -> u64 {
+    RESTARTS.load(Ordering::Relaxed)
+}
+
+/// Run a worker and restart it, with its queue, when it panics outside a step (a panic
+/// inside one is caught by [`tick`]): the simulation it was working on is faulted, the
+/// others go on. Says so in the log and in `usm_worker_restarts_total`.
+#[allow(clippy::too_many_arguments)]
+fn supervise(
+    index: usize,
     rx: Receiver<Msg>,
     out: Sender<Vec<Arc<Entry>>>,
     load: Arc<AtomicUsize>,
@@ -288,22 +313,58 @@ fn run_worker(
     stopping: Arc<AtomicBool>,
     pacing: Pacing,
 ) {
+    let mut queue = WorkerQueue::default();
+    loop {
+        let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            run_worker(&mut queue, &rx, &out, &load, &busy_ns, inside, &stopping, pacing);
+        }));
+        let Err(panic) = run else { return };
+        inside.leave();
+        RESTARTS.fetch_add(1, Ordering::Relaxed);
+        let why = panic_message(panic.as_ref());
+        if let Some(e) = queue.current.take() {
+            tracing::error!(sim = %e.id, "usm-worker-{index} panicked working on it, restarted; the simulation is faulted: {why}");
+            let mut h = e.hosted.lock();
+            let o = h.fault_internal(&format!("panic in its worker: {why}"));
+            e.queued.store(false, Ordering::Release);
+            load.fetch_sub(1, Ordering::Relaxed);
+            e.enqueue(o);
+            e.answer_steps(&Err(format!("simulation {} faulted: {why}", e.id)));
+            drop(h);
+            let _ = out.send(vec![e]);
+        } else {
+            tracing::error!("usm-worker-{index} panicked, restarted: {why}");
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_worker(
+    queue: &mut WorkerQueue,
+    rx: &Receiver<Msg>,
+    out: &Sender<Vec<Arc<Entry>>>,
+    load: &AtomicUsize,
+    busy_ns: &AtomicU64,
+    inside: &Inside,
+    stopping: &AtomicBool,
+    pacing: Pacing,
+) {
     let Pacing { quantum, coalesce, publish_inline } = pacing;
-    let mut heap: BinaryHeap<Due> = BinaryHeap::new();
+    let heap = &mut queue.heap;
     // Simulations with outputs queued in their outbox during this burst.
     let mut held: Vec<Arc<Entry>> = Vec::with_capacity(MAX_HELD);
     let mut last_wake = Instant::now();
     let mut burst_outputs = 0usize;
     let mut seq = 0u64;
-    let mut push = |heap: &mut BinaryHeap<Due>, deadline: Instant, entry: Arc<Entry>| {
+    let mut push = |heap: &mut BinaryHeap<Due>, deadline: Instant, generation: u64, entry: Arc<Entry>| {
         seq += 1;
-        heap.push(Due { deadline, seq, entry });
+        heap.push(Due { deadline, seq, generation, entry });
     };
     loop {
         let now = Instant::now();
         let burst_over = heap.peek().is_none_or(|d| d.deadline > now + coalesce);
         if burst_over || held.len() >= MAX_HELD {
-            hand_off(&mut held, &out);
+            hand_off(&mut held, out);
         }
         if burst_over {
             burst_outputs = 0;
@@ -333,7 +394,7 @@ fn run_worker(
         };
         match msg {
             Some(Msg::Stop) => {
-                hand_off(&mut held, &out);
+                hand_off(&mut held, out);
                 return;
             }
             Some(Msg::Schedule(e)) => {
@@ -343,16 +404,19 @@ fn run_worker(
                     // The window opens one period before the first deadline: the first step
                     // is computed at the start of the interval it simulates.
                     let mut h = e.hosted.lock();
-                    let period = h.period();
-                    h.start_rtf_window_at(now.checked_sub(period).unwrap_or(now));
+                    if h.runs_on_clock() {
+                        let period = h.period();
+                        h.start_rtf_window_at(now.checked_sub(period).unwrap_or(now));
+                    }
                 }
-                push(&mut heap, now, e);
+                let generation = e.generation.load(Ordering::Acquire);
+                push(heap, now, generation, e);
                 continue;
             }
             None => {}
         }
         if stopping.load(Ordering::Acquire) {
-            hand_off(&mut held, &out);
+            hand_off(&mut held, out);
             return;
         }
         let now = Instant::now();
@@ -360,7 +424,13 @@ fn run_worker(
         if top.deadline > now + coalesce {
             continue;
         }
-        let Some(Due { deadline, entry, .. }) = heap.pop() else { continue };
+        let Some(Due { deadline, entry, generation, .. }) = heap.pop() else { continue };
+        if generation != entry.generation.load(Ordering::Acquire) {
+            // Superseded by a later Schedule of the same simulation.
+            load.fetch_sub(1, Ordering::Relaxed);
+            continue;
+        }
+        queue.current = Some(entry.clone());
         inside.enter();
         let Ticked { mut next, mut produced, started, mut done, mut late } = tick(&entry, deadline);
         // A late step means a stall (of this worker, of the process or of the whole VM):
@@ -396,8 +466,9 @@ fn run_worker(
         inside.leave();
         let busy = u64::try_from(busy_until.saturating_duration_since(started).as_nanos()).unwrap_or(u64::MAX);
         busy_ns.fetch_add(busy, Ordering::Relaxed);
+        queue.current = None;
         match next {
-            Some(next) => push(&mut heap, next, entry),
+            Some(next) => push(heap, next, generation, entry),
             None => {
                 load.fetch_sub(1, Ordering::Relaxed);
             }
@@ -434,7 +505,9 @@ impl Ticked {
     }
 }
 
-/// One step of a scheduled simulation.
+/// One step of a scheduled simulation: of its clock, or of a step request (as fast as
+/// the worker's turns allow, one step per turn). A panic inside the step faults this
+/// simulation only (status, event, `usm_sim_panics_total`); the worker goes on.
 fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
     if entry.deleted.load(Ordering::Acquire) {
         return Ticked::none();
@@ -444,10 +517,27 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
         entry.queued.store(false, Ordering::Release);
         return Ticked::none();
     }
+    let requested = !h.runs_on_clock();
     let period = h.period();
     let start = Instant::now();
-    let out = h.step(start);
-    let fast = h.clock == ClockMode::Fast;
+    let stepped = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        if requested {
+            h.step_pending(start)
+        } else {
+            h.step(start)
+        }
+    }));
+    let out = match stepped {
+        Ok(out) => out,
+        Err(panic) => {
+            PANICS.fetch_add(1, Ordering::Relaxed);
+            let why = panic_message(panic.as_ref());
+            tracing::error!(sim = %entry.id, "panic in a step, the simulation is faulted: {why}");
+            h.fault_internal(&format!("panic in its step: {why}"))
+        }
+    };
+    // A fast clock and step requests run as fast as the turns come round.
+    let fast = requested || h.clock == ClockMode::Fast;
     let done = Instant::now();
     let late = !fast && done > deadline + period;
     let next = if fast {
@@ -470,8 +560,33 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
     }
     let produced = !out.is_empty();
     entry.enqueue(out);
+    if requested && h.steps_pending() == 0 {
+        // The request's last step (or a fault ended it): answered after its state.
+        let info = entry.info_of(&h);
+        entry.answer_steps(&Ok(info));
+    }
+    let produced = produced || entry.has_output();
     drop(h);
     Ticked { next: keep.then_some(next), produced, started: start, done, late }
+}
+
+/// Panics caught in simulation steps since the start (`/metrics`).
+static PANICS: AtomicU64 = AtomicU64::new(0);
+
+/// Panics caught in simulation steps since the server started.
+pub fn panics_caught() -> u64 {
+    PANICS.load(Ordering::Relaxed)
+}
+
+/// The text of a panic's payload.
+pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    if let Some(s) = panic.downcast_ref::<&str>() {
+        (*s).to_owned()
+    } else if let Some(s) = panic.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "a panic without a message".to_owned()
+    }
 }
 
 #[cfg(test)]

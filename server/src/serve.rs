@@ -54,14 +54,19 @@ pub async fn run(
     tracing::debug!(?pacing, "scheduler pacing");
     let scheduler = Scheduler::new(config.workers, pacing).context("starting the scheduler")?;
     let recorder = crate::record::Recorder::start().context("starting the recorder")?;
-    let registry = Arc::new(Registry::new(
+    let mut registry = Registry::new(
         config.server_id.clone(),
         limits,
         session.clone(),
         scheduler,
         recorder.clone(),
         config.record_dir.clone(),
-    ));
+    );
+    if let Ok(text) = std::env::var("USMD_FAILPOINTS") {
+        registry.failpoints = crate::config::Failpoints::parse(&text).map_err(anyhow::Error::msg)?;
+        tracing::warn!("failpoints set (USMD_FAILPOINTS={text}): faults will be injected on purpose");
+    }
+    let registry = Arc::new(registry);
     let bus = crate::bus::declare(&registry)?;
     let listener =
         tokio::net::TcpListener::bind(config.http).await.with_context(|| format!("binding {}", config.http))?;
@@ -80,11 +85,36 @@ pub async fn run(
         }
     }
     let watch = tokio::spawn(watch_stuck(registry.clone()));
-    let app = router(ApiState { registry: registry.clone(), api_token: config.api_token.clone() });
-    axum::serve(listener, app).with_graceful_shutdown(shutdown).await.context("http server")?;
+    let app = router(ApiState {
+        registry: registry.clone(),
+        api_token: config.api_token.clone(),
+        allowed_hosts: Arc::new(config.allowed_hosts.clone()),
+        downloads: Arc::new(tokio::sync::Semaphore::new(limits.max_downloads)),
+    });
+    let timeout = crate::hosted::seconds(config.shutdown_timeout_s);
+    let listener = crate::http_listener::BoundedListener::new(
+        listener,
+        limits.max_connections,
+        crate::hosted::seconds(limits.http_idle_s).max(Duration::from_millis(100)),
+    );
+    // Graceful, but bounded: after the signal, connections still open after the shutdown
+    // timeout (a download nobody reads) do not hold the recordings' closing back.
+    let (signalled_tx, signalled_rx) = tokio::sync::oneshot::channel::<()>();
+    let shutdown = async move {
+        shutdown.await;
+        let _ = signalled_tx.send(());
+    };
+    let server = axum::serve(listener, app).with_graceful_shutdown(shutdown);
+    let server = std::pin::pin!(std::future::IntoFuture::into_future(server));
+    tokio::select! {
+        r = server => r.context("http server")?,
+        () = async {
+            let _ = signalled_rx.await;
+            tokio::time::sleep(timeout).await;
+        } => tracing::warn!("HTTP connections still open {:.1} s after the signal: not waiting for them", timeout.as_secs_f64()),
+    }
     tracing::info!("shutting down");
     watch.abort();
-    let timeout = Duration::from_secs_f64(config.shutdown_timeout_s);
     let reg = registry.clone();
     tokio::task::spawn_blocking(move || reg.scheduler.stop(timeout)).await.ok();
     // Every open recording gets its summary and index before the process exits.

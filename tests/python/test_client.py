@@ -184,3 +184,49 @@ def test_the_rust_client_and_the_python_client_decode_a_recording_alike(tmp_path
         assert s["psi"] == list(py.psi[k]) and s["psi_dot"] == list(py.psi_dot[k])
         assert s["effector_forces"] == list(py.effector_forces[k])
         assert s["cross_track"] == py.cross_track[k] and s["heading_ref"] == py.heading_ref[k]
+
+
+def test_send_wrench_moves_a_wrench_mode_robot(client):
+    """Issue 16: send_wrench always raised (the schema's field is mz, not torque)."""
+    sim = client.create(scenario(mode="wrench", clock="lockstep"))
+    it = client.states(sim, timeout=10)
+    time.sleep(0.3)
+    last = None
+    for _ in range(20):  # lockstep: one command, one step, one state
+        client.send_wrench(sim, [20.0, 0.0, 0.0])
+        last = next(it)
+    it.close()
+    client.check(sim)  # no rejection
+    assert last.step == 20
+    # The forces allocated for the client's wrench (3 effectors, no saturation) give it back,
+    # up to how far the body moved in the step since (the state shows the new pose).
+    achieved = last.wrench_achieved
+    assert abs(achieved.fx - 20.0) < 1.0 and abs(achieved.fy) < 1.0 and abs(achieved.mz) < 1.0, achieved
+    assert any(f != 0.0 for f in last.effector_forces)
+    assert last.p_cm_dot.x != 0.0 or last.p_cm_dot.y != 0.0
+    client.delete(sim)
+
+
+def test_the_api_token_is_sent_with_rest_calls(tmp_path):
+    """Issue 16: REST calls could not send the bearer token."""
+    server = Server(tmp_path, ("--api-token", "s3cret"))
+    try:
+        with Client(connect=[server.zenoh], http=server.http, timeout=5.0) as anonymous:
+            with pytest.raises(ClientError, match="401"):
+                anonymous.create(scenario())
+        with Client(connect=[server.zenoh], http=server.http, timeout=5.0, api_token="s3cret") as c:
+            sim = c.create(scenario())
+            c.delete(sim)
+    finally:
+        server.stop(15)
+
+
+def test_streams_give_up_after_the_client_timeout_by_default(client):
+    """Issue 16: states()/events() waited for ever by default."""
+    with Client(connect=client.endpoints, http=client.http, timeout=0.5) as c:
+        sim = c.create(scenario(clock="lockstep"))
+        t0 = time.monotonic()
+        with pytest.raises(ClientError, match="within 0.5 s"):
+            next(c.events(sim))
+        assert time.monotonic() - t0 < 5
+        c.delete(sim)

@@ -3,6 +3,7 @@
 
 mod clients;
 mod harness;
+mod hostile;
 mod recording;
 
 use std::time::{Duration, Instant};
@@ -388,6 +389,17 @@ fn api_token_protects_mutating_endpoints() {
     assert_eq!(s, 201, "{v}");
     let (s, _) = server.request("GET", "/v1/sims", None);
     assert_eq!(s, 200);
+    // The Rust client sends the token it is given.
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let anonymous = usm_client::Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
+        let e = anonymous.create(&scenario_text("paper-case-1.json")).await.unwrap_err();
+        assert!(e.to_string().contains("401"), "{e}");
+        let c = anonymous.with_api_token("s3cret");
+        let created = c.create(&scenario_text("paper-case-1.json")).await.unwrap();
+        c.delete(&created.id).await.unwrap();
+        c.close().await;
+    });
 }
 
 #[test]

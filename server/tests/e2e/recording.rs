@@ -6,7 +6,7 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use serde_json::json;
-use usm_proto::v1::{self, ControlAction, SimStatus};
+use usm_proto::v1::{self, ControlAction, EventKind, SimStatus};
 use usm_proto::Message;
 
 use crate::harness::*;
@@ -302,7 +302,7 @@ fn bad_files_and_names_get_clear_errors() {
     assert_eq!(s, 409, "{v}");
     assert!(v["detail"].as_str().unwrap().contains("not an MCAP file"), "{v}");
     let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "good.mcap", "rate": -1}"#));
-    assert_eq!(s, 409, "{v}");
+    assert_eq!((s, v["field"].as_str()), (422, Some("rate")), "{v}");
     let z = client(&[&server.zenoh]);
     let raw = zenoh::Wait::wait(z.declare_subscriber("usm/v1/sims/*/raw/**")).unwrap();
     let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "foreign.mcap", "rate": 0.5}"#));
@@ -314,6 +314,69 @@ fn bad_files_and_names_get_clear_errors() {
     assert_eq!(s, 204);
     let (s, v) = server.request("POST", "/v1/sims/nope-1/recording/start", None);
     assert_eq!(s, 404, "{v}");
+}
+
+/// Issue 16: a replay rate of 1e-300 panicked the replay's thread; a loop over an empty
+/// window spun a core and flooded subscribers.
+#[test]
+fn absurd_replay_options_are_refused_and_a_loop_never_spins() {
+    let dir = scratch("absurd");
+    let file = dir.join("s.mcap");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
+    let (code, out, err) =
+        usmd(&["run", scenario.to_str().unwrap(), "--duration", "1", "--quiet", "--record", file.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    let server = Server::start("absurdplay", &["--record-dir", dir.to_str().unwrap()]);
+    for (body, field) in [
+        (json!({"recording": "s.mcap", "rate": 1e-300}), "rate"),
+        (json!({"recording": "s.mcap", "rate": 1e300}), "rate"),
+        (json!({"recording": "s.mcap", "start": -1.0}), "start"),
+        (json!({"recording": "s.mcap", "start": 1e300}), "start"),
+        (json!({"recording": "s.mcap", "start": 0.5, "end": 0.2}), "end"),
+        (json!({"recording": "s.mcap", "loop": true, "start": 0, "end": 0}), "loop"),
+    ] {
+        let (s, v) = server.request("POST", "/v1/replays", Some(&body.to_string()));
+        assert_eq!((s, v["field"].as_str()), (422, Some(field)), "{body}: {v}");
+    }
+    let (_, list) = server.request("GET", "/v1/replays", None);
+    assert_eq!(list.as_array().unwrap().len(), 0, "{list}");
+
+    // A short loop goes round at the recording's pace, never faster: 0.2 s of states (21
+    // messages a lap at 50 Hz... and the events) at rate 1 for 1 s is about 5 laps.
+    let z = client(&[&server.zenoh]);
+    let states = zenoh::Wait::wait(z.declare_subscriber("usm/v1/sims/*/state")).unwrap();
+    let (s, v) = server.request(
+        "POST",
+        "/v1/replays",
+        Some(&json!({"recording": "s.mcap", "loop": true, "end": 0.2}).to_string()),
+    );
+    assert_eq!(s, 201, "{v}");
+    let t0 = Instant::now();
+    let mut n = 0;
+    while t0.elapsed() < Duration::from_secs(1) {
+        if states.recv_timeout(Duration::from_millis(50)).ok().flatten().is_some() {
+            n += 1;
+        }
+    }
+    assert!((30..=90).contains(&n), "{n} states in 1 s of a looped 0.2 s window");
+    // Its control takes the same ranges.
+    let id = v["id"].as_str().unwrap();
+    let reply = control(
+        &z,
+        id,
+        v1::ControlRequest {
+            action: ControlAction::SetRealTimeFactor as i32,
+            real_time_factor: 1e-300,
+            ..Default::default()
+        },
+    );
+    assert!(!reply.ok && reply.error.contains("real_time_factor"), "{reply:?}");
+    let reply = control(
+        &z,
+        id,
+        v1::ControlRequest { action: ControlAction::Seek as i32, seek_time_s: 1e300, ..Default::default() },
+    );
+    assert!(!reply.ok && reply.error.contains("seek_time_s"), "{reply:?}");
 }
 
 #[test]
@@ -428,4 +491,211 @@ fn a_lowlatency_server_refuses_to_replay_messages_too_large_for_it() {
     assert!(v["detail"].as_str().unwrap().contains("LowLatency"), "{v}");
     let (s, v) = server.request("POST", "/v1/replays", Some(&json!({"recording": names[0]}).to_string()));
     assert_eq!(s, 201, "{v}");
+}
+
+/// A tmpfs of `size` mounted at `dir` for one test (the tests run as root in CI; a full
+/// disk is what it is there for), unmounted when dropped.
+struct Tmpfs(PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &Path, size: &str) -> Self {
+        let st = Command::new("mount").args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"]).arg(dir).status();
+        assert!(st.is_ok_and(|s| s.success()), "mounting a tmpfs at {} (needs root)", dir.display());
+        Self(dir.to_owned())
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// Issue 16: a recording whose write failed (disk full) stopped silently: still "recording",
+/// `recording_lost: 0`, no event.
+#[test]
+fn a_full_disk_stops_the_recording_with_a_status_an_event_and_a_readable_file() {
+    let dir = scratch("full");
+    let _fs = Tmpfs::mount(&dir, "192k");
+    let server = Server::start("full", &["--record-dir", dir.to_str().unwrap()]);
+    let z = client(&[&server.zenoh]);
+    let id = server.create(&scenario_with("paper-case-1.json", json!({"clock": "fast", "real_time_factor": 1.0})));
+    let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
+    std::thread::sleep(Duration::from_millis(300));
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/start"), None);
+    assert_eq!(s, 201, "{v}");
+    let ev = events.wait_for(Duration::from_secs(30), |e| e.kind == EventKind::Recording as i32 && e.key == "failed");
+    assert!(ev.message.contains("failed"), "{}", ev.message);
+    assert!(!ev.message.contains(dir.to_str().unwrap()), "a server path in {}", ev.message);
+    let v = server.sim(&id);
+    assert!(v["recording"].is_null(), "{v}");
+    assert!(v["recording_error"].as_str().unwrap().contains("failed"), "{v}");
+    assert_eq!(v["status"], "running");
+    let (_, text) = server.get_text("/metrics");
+    assert!(text.lines().any(|l| l == "usm_recording_failures_total 1"), "{text}");
+    // What was written before the disk filled up is readable.
+    let path = only_file(&dir);
+    let rec = usm_server::session_file::RecordedSession::read(&path).unwrap();
+    assert!(rec.messages.len() > 10, "{} messages readable", rec.messages.len());
+    // A new recording on a disk with room again works (the old file removed).
+    std::fs::remove_file(&path).unwrap();
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/pause"), None);
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/start"), None);
+    assert_eq!(s, 201, "{v}");
+    assert!(server.sim(&id)["recording_error"].is_null());
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/stop"), None);
+    assert_eq!(s, 200, "{v}");
+}
+
+/// A recording that reaches its size limit is closed cleanly (summary and index), with an
+/// event; the simulation goes on.
+#[test]
+fn a_recording_at_its_limit_is_closed_with_an_event() {
+    let dir = scratch("limit");
+    let server = Server::start("lim", &["--record-dir", dir.to_str().unwrap(), "--max-recording-bytes", "200000"]);
+    let z = client(&[&server.zenoh]);
+    let id = server.create(&scenario_with("paper-case-1.json", json!({"clock": "fast"})));
+    let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
+    std::thread::sleep(Duration::from_millis(300));
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/start"), None);
+    assert_eq!(s, 201, "{v}");
+    let ev = events.wait_for(Duration::from_secs(30), |e| e.kind == EventKind::Recording as i32 && e.key == "failed");
+    assert!(ev.message.contains("size limit of 200000 bytes"), "{}", ev.message);
+    assert!(eventually(T, || server.sim(&id)["recording"].is_null()));
+    let path = only_file(&dir);
+    assert!(topics(&path).values().sum::<u64>() > 10, "a complete, indexed file");
+    assert_eq!(server.sim(&id)["status"], "running");
+}
+
+/// Issue 16: a recording opened by a create that then failed leaked its file and descriptor;
+/// downloads followed symlinks; listings and errors showed server paths.
+#[test]
+fn failed_creates_leave_no_file_and_links_and_paths_stay_inside() {
+    let dir = scratch("links");
+    let server = Server::start("links", &["--record-dir", dir.to_str().unwrap(), "--max-sims", "1"]);
+    server.create(&scenario_text("paper-case-1.json"));
+    for _ in 0..5 {
+        let (s, v) =
+            server.request("POST", "/v1/sims", Some(&scenario_with("paper-case-2.json", json!({"record": true}))));
+        assert_eq!(s, 429, "{v}");
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let files: Vec<_> = std::fs::read_dir(&dir).map(|d| d.map(|e| e.unwrap().path()).collect()).unwrap_or_default();
+    assert!(files.is_empty(), "{files:?}");
+    let open_files = std::fs::read_dir(format!("/proc/{}/fd", server.child.id()))
+        .unwrap()
+        .filter_map(|e| std::fs::read_link(e.unwrap().path()).ok())
+        .filter(|p| p.starts_with(&dir))
+        .count();
+    assert_eq!(open_files, 0);
+
+    // A link in the record directory is neither listed, served nor replayed.
+    std::fs::write(dir.join("secret.txt"), "not yours").unwrap();
+    std::os::unix::fs::symlink(dir.join("secret.txt"), dir.join("link.mcap")).unwrap();
+    std::os::unix::fs::symlink("/etc/passwd", dir.join("passwd.mcap")).unwrap();
+    let (s, v) = server.request("GET", "/v1/recordings", None);
+    assert_eq!(s, 200);
+    assert_eq!(v["recordings"].as_array().unwrap().len(), 0, "{v}");
+    assert!(!v.to_string().contains(dir.to_str().unwrap()), "a server path in {v}");
+    for name in ["link.mcap", "passwd.mcap"] {
+        let (s, body) = server.get_text(&format!("/v1/recordings/{name}"));
+        assert_eq!(s, 403, "{body}");
+        assert!(!body.contains("root:"), "{body}");
+        let (s, v) = server.request("POST", "/v1/replays", Some(&json!({"recording": name}).to_string()));
+        assert_eq!(s, 403, "{v}");
+    }
+    // An unreadable recording's error names the file, not where it is.
+    std::fs::write(dir.join("junk.mcap"), "junk").unwrap();
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "junk.mcap"}"#));
+    assert_eq!(s, 409, "{v}");
+    assert!(v["detail"].as_str().unwrap().contains("junk.mcap"), "{v}");
+    assert!(!v.to_string().contains(dir.to_str().unwrap()), "a server path in {v}");
+}
+
+/// Downloads are streamed and bounded in number; the replays too; a slow client holds
+/// SIGTERM up for at most the shutdown timeout, and every recording is closed and indexed.
+#[test]
+fn downloads_and_replays_are_bounded_and_a_slow_client_does_not_hold_shutdown() {
+    let dir = scratch("bounded");
+    let file = dir.join("big.mcap");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
+    let (code, out, err) =
+        usmd(&["run", scenario.to_str().unwrap(), "--duration", "60", "--quiet", "--record", file.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    // A large file to download (120 MB, more than the sockets of loopback can buffer): any
+    // MCAP file in the record directory is served.
+    let huge = dir.join("huge.mcap");
+    {
+        let mut w = mcap::WriteOptions::new()
+            .compression(None)
+            .create(std::io::BufWriter::new(std::fs::File::create(&huge).unwrap()))
+            .unwrap();
+        let ch = w.add_channel(0, "/blob", "octet-stream", &Default::default()).unwrap();
+        let mut blob = vec![0u8; 1 << 20];
+        for k in 0..120u64 {
+            for (i, b) in blob.iter_mut().enumerate() {
+                *b = (i as u64).wrapping_mul(2654435761).wrapping_add(k) as u8;
+            }
+            let header = mcap::records::MessageHeader { channel_id: ch, sequence: 0, log_time: k, publish_time: 0 };
+            w.write_to_known_channel(&header, &blob).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    assert!(std::fs::metadata(&huge).unwrap().len() > 100_000_000);
+    let mut server = Server::start(
+        "bounded",
+        &[
+            "--record-dir",
+            dir.to_str().unwrap(),
+            "--max-downloads",
+            "2",
+            "--max-replays",
+            "1",
+            "--shutdown-timeout",
+            "2",
+        ],
+    );
+    // Two clients that start a download and stop reading.
+    let addr = server.http.trim_start_matches("http://").to_owned();
+    let slow: Vec<std::net::TcpStream> = (0..2)
+        .map(|_| {
+            let mut s = std::net::TcpStream::connect(&addr).unwrap();
+            std::io::Write::write_all(
+                &mut s,
+                format!("GET /v1/recordings/huge.mcap HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes(),
+            )
+            .unwrap();
+            s
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(500));
+    let (s, v) = server.request("GET", "/v1/recordings/huge.mcap", None);
+    assert_eq!(s, 429, "{v}");
+    // The server's memory did not take the file in (streamed in chunks).
+    let rss_kb = std::fs::read_to_string(format!("/proc/{}/status", server.child.id()))
+        .unwrap()
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:").map(|v| v.trim().trim_end_matches(" kB").parse::<u64>().unwrap()))
+        .unwrap();
+    assert!(rss_kb < 150_000, "usmd RSS {rss_kb} kB");
+    // One replay at a time.
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "big.mcap", "loop": true}"#));
+    assert_eq!(s, 201, "{v}");
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "big.mcap"}"#));
+    assert_eq!(s, 429, "{v}");
+    // A recording in progress, then SIGTERM with the slow downloads still connected.
+    server.create(&scenario_with("paper-case-1.json", json!({"record": true})));
+    std::thread::sleep(Duration::from_millis(500));
+    let t = Instant::now();
+    assert!(server.terminate().success());
+    assert!(t.elapsed() < Duration::from_secs(8), "exit took {:?}", t.elapsed());
+    drop(slow);
+    let recorded: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap().to_str().unwrap().starts_with("bounded-"))
+        .collect();
+    assert_eq!(recorded.len(), 1, "{recorded:?}");
+    assert!(topics(&recorded[0]).values().sum::<u64>() > 10, "closed with summary and index");
 }

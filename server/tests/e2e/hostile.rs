@@ -1,0 +1,276 @@
+//! One bad client never hurts the others: each attack found by trying the product (issue
+//! 16) against a real usmd, and what must hold for everyone else while it happens.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::time::{Duration, Instant};
+
+use serde_json::json;
+use usm_proto::v1::{self, ControlAction, EventKind};
+use usm_proto::Message;
+
+use crate::harness::*;
+
+const T: Duration = Duration::from_secs(10);
+
+/// Steps a simulation takes within `window` (by its REST step counter).
+fn steps_in(server: &Server, id: &str, window: Duration) -> u64 {
+    let before = server.sim(id)["step"].as_u64().unwrap();
+    std::thread::sleep(window);
+    server.sim(id)["step"].as_u64().unwrap() - before
+}
+
+/// A request written byte for byte (the headers a browser would send), on its own
+/// connection: (status, body).
+fn raw_http(server: &Server, request: &str) -> (u16, String) {
+    let addr = server.http.trim_start_matches("http://");
+    let mut s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(T)).unwrap();
+    s.write_all(request.as_bytes()).unwrap();
+    let mut text = String::new();
+    let _ = s.read_to_string(&mut text);
+    let status = text.split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    let body = text.split_once("\r\n\r\n").map(|(_, b)| b.to_owned()).unwrap_or_default();
+    (status, body)
+}
+
+fn post_raw(server: &Server, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, String) {
+    let addr = server.http.trim_start_matches("http://");
+    let mut req =
+        format!("POST {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
+    for (k, v) in headers {
+        req.push_str(&format!("{k}: {v}\r\n"));
+    }
+    req.push_str("\r\n");
+    req.push_str(body);
+    raw_http(server, &req)
+}
+
+#[test]
+fn a_tiny_real_time_factor_is_refused_everywhere_and_stops_no_worker() {
+    let server = Server::start("rtf", &["--workers", "1"]);
+    let z = client(&[&server.zenoh]);
+    let good = server.create(&scenario_text("paper-case-1.json"));
+
+    for rtf in [1e-300, 0.0, -1.0, 1e308] {
+        let (s, v) = server.request(
+            "POST",
+            "/v1/sims",
+            Some(&scenario_with("paper-case-1.json", json!({"real_time_factor": rtf}))),
+        );
+        assert_eq!((s, v["field"].as_str()), (422, Some("real_time_factor")), "{rtf}: {v}");
+    }
+    let (s, v) =
+        server.request("POST", &format!("/v1/sims/{good}/real_time_factor"), Some(r#"{"real_time_factor": 1e-300}"#));
+    assert_eq!((s, v["field"].as_str()), (422, Some("real_time_factor")), "{v}");
+    let reply = control(
+        &z,
+        &good,
+        v1::ControlRequest {
+            action: ControlAction::SetRealTimeFactor as i32,
+            real_time_factor: 1e-300,
+            ..Default::default()
+        },
+    );
+    assert!(!reply.ok && reply.error.contains("real_time_factor"), "{reply:?}");
+    // The accepted range's ends are accepted.
+    let (s, v) =
+        server.request("POST", &format!("/v1/sims/{good}/real_time_factor"), Some(r#"{"real_time_factor": 0.001}"#));
+    assert_eq!(s, 200, "{v}");
+    let (s, v) =
+        server.request("POST", &format!("/v1/sims/{good}/real_time_factor"), Some(r#"{"real_time_factor": 1}"#));
+    assert_eq!(s, 200, "{v}");
+
+    // The only worker still steps: the good simulation at its 100 Hz, a new one too.
+    let n = steps_in(&server, &good, Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "{n} steps in 1 s");
+    let other = server.create(&scenario_text("paper-case-2.json"));
+    assert!(eventually(T, || server.sim(&other)["step"].as_u64().unwrap() > 50));
+    assert_eq!(server.sim(&good)["status"], "running");
+}
+
+#[test]
+fn absurd_hosting_numbers_get_a_clear_error_never_a_panic() {
+    let server = Server::start("absurd", &[]);
+    for (field, value) in [
+        ("watchdog_timeout", json!(1e20)),
+        ("watchdog_timeout", json!(1e-300)),
+        ("duration", json!(1e308)),
+        ("real_time_factor", json!(1e-300)),
+    ] {
+        let (s, v) =
+            server.request("POST", "/v1/sims", Some(&scenario_with("paper-case-1.json", json!({field: value}))));
+        assert_eq!((s, v["field"].as_str()), (422, Some(field)), "{field}={value}: {v}");
+        let detail = v["detail"].as_str().unwrap();
+        assert!(detail.contains("range") || detail.contains("limit"), "{detail}");
+        assert!(!detail.contains("panic"), "{detail}");
+    }
+    // A step count past the limit, over REST and Zenoh.
+    let id = server.create(&scenario_with("paper-case-1.json", json!({"clock": "lockstep"})));
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/step?steps=4000000000"), None);
+    assert_eq!((s, v["field"].as_str()), (422, Some("steps")), "{v}");
+    let z = client(&[&server.zenoh]);
+    let reply = control(
+        &z,
+        &id,
+        v1::ControlRequest { action: ControlAction::Step as i32, steps: u32::MAX, ..Default::default() },
+    );
+    assert!(!reply.ok && reply.error.contains("steps"), "{reply:?}");
+}
+
+#[test]
+fn a_huge_step_request_stalls_nothing_and_pause_cancels_it() {
+    let server = Server::start("bigstep", &["--workers", "1"]);
+    let z = client(&[&server.zenoh]);
+    let stepped = server.create(&scenario_text("paper-case-1.json"));
+    let other = server.create(&scenario_text("paper-case-2.json"));
+    let (s, v) = server.request("POST", &format!("/v1/sims/{stepped}/pause"), None);
+    assert_eq!(s, 200, "{v}");
+
+    let http = server.http.clone();
+    let path = format!("/v1/sims/{stepped}/step?steps=1000000");
+    let asked = Instant::now();
+    let request = std::thread::spawn(move || {
+        let agent: ureq::Agent =
+            ureq::Agent::config_builder().http_status_as_error(false).timeout_global(Some(T)).build().into();
+        let mut r = agent.post(format!("{http}{path}")).header("content-type", "application/json").send("").unwrap();
+        let status = r.status().as_u16();
+        let body: serde_json::Value = serde_json::from_str(&r.body_mut().read_to_string().unwrap()).unwrap();
+        (status, body, asked.elapsed())
+    });
+    std::thread::sleep(Duration::from_millis(300));
+
+    // Meanwhile everything answers at once, the stepped simulation's view included, and the
+    // other simulation keeps its rate.
+    for path in ["/healthz", "/v1/sims", &format!("/v1/sims/{stepped}"), "/metrics"] {
+        let t = Instant::now();
+        let (s, _) = server.get_text(path);
+        assert_eq!(s, 200, "{path}");
+        assert!(t.elapsed() < Duration::from_millis(500), "{path} took {:?}", t.elapsed());
+    }
+    let t = Instant::now();
+    let info = v1::SimInfo::decode(&*get_one(&z, &format!("usm/v1/sims/{stepped}/info"))).unwrap();
+    assert!(t.elapsed() < Duration::from_millis(500), "info took {:?}", t.elapsed());
+    assert!(info.steps_pending > 0, "{info:?}");
+    let n = steps_in(&server, &other, Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "the other simulation took {n} steps in 1 s");
+
+    // The request answers within bounded time: 202 with its progress.
+    let (status, body, took) = request.join().unwrap();
+    assert_eq!(status, 202, "{body}");
+    assert!(took < Duration::from_secs(4), "{took:?}");
+    assert!(body["steps_pending"].as_u64().unwrap() > 0, "{body}");
+    let progressed = server.sim(&stepped)["step"].as_u64().unwrap();
+    assert!(progressed > 100, "{progressed} steps taken");
+
+    // Pause cancels it; the simulation stays paused where it got to.
+    let (s, v) = server.request("POST", &format!("/v1/sims/{stepped}/pause"), None);
+    assert_eq!((s, v["steps_pending"].as_u64()), (200, Some(0)), "{v}");
+    let at = server.sim(&stepped)["step"].as_u64().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(server.sim(&stepped)["step"].as_u64().unwrap(), at);
+    assert_eq!(server.sim(&stepped)["status"], "paused");
+
+    // A small request is answered when done, with the state after it.
+    let (s, v) = server.request("POST", &format!("/v1/sims/{stepped}/step?steps=25"), None);
+    assert_eq!((s, v["step"].as_u64()), (200, Some(at + 25)), "{v}");
+    // Over Zenoh too: the reply comes after the last step.
+    let reply = control(
+        &z,
+        &stepped,
+        v1::ControlRequest { action: ControlAction::Step as i32, steps: 30, ..Default::default() },
+    );
+    assert!(reply.ok, "{reply:?}");
+    assert_eq!(reply.info.unwrap().step, at + 55);
+    // A second request while one runs is refused, and delete cancels the running one.
+    let (s, _) = server.request("POST", &format!("/v1/sims/{stepped}/step?steps=1000000"), None);
+    assert_eq!(s, 202);
+    let (s, v) = server.request("POST", &format!("/v1/sims/{stepped}/step?steps=1"), None);
+    assert_eq!(s, 409, "{v}");
+    let (s, _) = server.request("DELETE", &format!("/v1/sims/{stepped}"), None);
+    assert_eq!(s, 204);
+    let n = steps_in(&server, &other, Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "the other simulation took {n} steps in 1 s");
+}
+
+#[test]
+fn a_panic_in_one_simulation_faults_it_alone() {
+    let server = Server::start_with_env("panic", &["--workers", "1"], &[("USMD_FAILPOINTS", "step-panic=boom@30")]);
+    let z = client(&[&server.zenoh]);
+    let good = server.create(&scenario_text("paper-case-1.json"));
+    let boom = server.create(&scenario_with("paper-case-2.json", json!({"name": "boom"})));
+    let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{boom}/events"));
+    let ev = events.wait_for(T, |e| e.kind == EventKind::Fault as i32);
+    assert!(ev.message.contains("panic"), "{}", ev.message);
+    let v = server.sim(&boom);
+    assert_eq!(v["status"], "faulted", "{v}");
+    assert!(v["fault"].as_str().unwrap().contains("failpoint"), "{v}");
+    // The worker they share goes on with the other simulation, and new ones.
+    let n = steps_in(&server, &good, Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "{n} steps in 1 s");
+    let (_, text) = server.get_text("/metrics");
+    assert!(text.lines().any(|l| l == "usm_sim_panics_total 1"), "{text}");
+    // Reset brings it back; it panics again at step 30 and faults again, nothing else.
+    let (s, v) = server.request("POST", &format!("/v1/sims/{boom}/reset"), None);
+    assert_eq!(s, 200, "{v}");
+    events.wait_for(T, |e| e.kind == EventKind::Fault as i32);
+    assert_eq!(server.sim(&good)["status"], "running");
+}
+
+#[test]
+fn a_web_page_cannot_drive_the_server() {
+    let server = Server::start("csrf", &[]);
+    let id = server.create(&scenario_text("paper-case-1.json"));
+    let scenario = scenario_text("paper-case-2.json");
+    let count = || server.request("GET", "/v1/sims", None).1["sims"].as_array().unwrap().len();
+
+    // A cross-site "simple" request: text/plain or a form, with the page's origin.
+    let (s, body) =
+        post_raw(&server, "/v1/sims", &[("Content-Type", "text/plain"), ("Origin", "http://evil.example")], &scenario);
+    assert!(s == 403 || s == 415, "{s} {body}");
+    let (s, body) = post_raw(&server, "/v1/sims", &[("Content-Type", "text/plain")], &scenario);
+    assert_eq!(s, 415, "{body}");
+    let (s, body) = post_raw(
+        &server,
+        &format!("/v1/sims/{id}/pause"),
+        &[("Content-Type", "application/x-www-form-urlencoded"), ("Origin", "https://evil.example")],
+        "a=b",
+    );
+    assert!(s == 403 || s == 415, "{s} {body}");
+    // A body-less post from a page (fetch no-cors): refused by its origin alone.
+    let (s, body) = post_raw(&server, &format!("/v1/sims/{id}/pause"), &[("Origin", "http://evil.example")], "");
+    assert_eq!(s, 403, "{body}");
+    assert!(body.contains("Origin"), "{body}");
+    let (s, body) = post_raw(&server, &format!("/v1/sims/{id}/pause"), &[("Origin", "null")], "");
+    assert_eq!(s, 403, "{body}");
+    assert_eq!(count(), 1);
+    assert_eq!(server.sim(&id)["status"], "running");
+
+    // DNS rebinding: the page's own host name in Host, for reading too.
+    let addr = server.http.trim_start_matches("http://").to_owned();
+    let port = addr.rsplit(':').next().unwrap();
+    let (s, body) = raw_http(
+        &server,
+        &format!("GET /v1/sims HTTP/1.1\r\nHost: rebind.evil.example:{port}\r\nConnection: close\r\n\r\n"),
+    );
+    assert_eq!(s, 403, "{body}");
+    assert!(body.contains("--allowed-host"), "{body}");
+
+    // The server's own origins still work: loopback by name and by address.
+    for origin in [format!("http://127.0.0.1:{port}"), format!("http://localhost:{port}")] {
+        let (s, body) = post_raw(
+            &server,
+            &format!("/v1/sims/{id}/pause"),
+            &[("Content-Type", "application/json"), ("Origin", &origin)],
+            "",
+        );
+        assert_eq!(s, 200, "{origin}: {body}");
+    }
+    let (s, body) =
+        raw_http(&server, &format!("GET /v1/sims HTTP/1.1\r\nHost: localhost:{port}\r\nConnection: close\r\n\r\n"));
+    assert_eq!(s, 200, "{body}");
+    // An operator can allow another name.
+    let named = Server::start("csrf2", &["--allowed-host", "sim.lab.example"]);
+    let (s, body) = raw_http(&named, "GET /healthz HTTP/1.1\r\nHost: sim.lab.example\r\nConnection: close\r\n\r\n");
+    assert_eq!(s, 200, "{body}");
+}
