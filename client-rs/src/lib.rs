@@ -138,6 +138,26 @@ impl Client {
     /// Connect in client mode to these endpoints (a `usmd serve` listener), scouting off.
     /// Fails with the endpoints named when none answers.
     pub async fn connect(endpoints: &[&str]) -> Result<Self, ClientError> {
+        Self::connect_opts(endpoints, None).await
+    }
+
+    /// [`Client::connect`] to servers started with `--api-token`: the token is presented as
+    /// Zenoh credentials (without them such a server refuses the session) and sent with
+    /// REST requests.
+    pub async fn connect_with_token(endpoints: &[&str], token: &str) -> Result<Self, ClientError> {
+        Ok(Self::connect_opts(endpoints, Some(token)).await?.with_api_token(token))
+    }
+
+    /// Present `token` as the Zenoh credentials of a server started with `--api-token`
+    /// (for [`Client::connect_with_config`]).
+    pub fn authenticate(config: &mut zenoh::Config, token: &str) -> Result<(), ClientError> {
+        for (k, v) in keys::zenoh_credentials(token) {
+            config.insert_json5(k, &v).map_err(|e| ClientError::Usage(format!("zenoh credentials: {e}")))?;
+        }
+        Ok(())
+    }
+
+    async fn connect_opts(endpoints: &[&str], token: Option<&str>) -> Result<Self, ClientError> {
         let list = endpoints.join(", ");
         let unreachable = |reason: String| ClientError::Unreachable { endpoints: list.clone(), reason };
         if endpoints.is_empty() {
@@ -150,6 +170,9 @@ impl Client {
         set(&mut c, "scouting/multicast/enabled", "false")?;
         set(&mut c, "connect/endpoints", &serde_json::to_string(endpoints).unwrap_or_default())?;
         set(&mut c, "connect/timeout_ms", "3000")?;
+        if let Some(t) = token {
+            Self::authenticate(&mut c, t)?;
+        }
         let session = zenoh::open(c).await.map_err(|e| unreachable(zenoh_text(&e)))?;
         Ok(Self {
             session,

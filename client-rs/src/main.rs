@@ -30,7 +30,8 @@ struct Cli {
     /// REST address of a usmd server (for create and delete).
     #[arg(long, global = true, env = "USM_HTTP", default_value = "http://127.0.0.1:8080")]
     http: String,
-    /// Bearer token of a server started with --api-token (for create and delete).
+    /// The token of a server started with --api-token: Zenoh credentials, and the REST bearer
+    /// token (for create and delete).
     #[arg(long, global = true, env = "USM_API_TOKEN", hide_env_values = true)]
     api_token: Option<String>,
     #[command(subcommand)]
@@ -118,10 +119,22 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         return Ok(());
     }
     let endpoints: Vec<&str> = cli.connect.iter().map(String::as_str).collect();
-    let client = match &cli.zenoh_config {
-        Some(path) => Client::connect_with_config_file(path, &endpoints).await?,
-        None if endpoints.is_empty() => Client::connect(&["tcp/127.0.0.1:7447"]).await?,
-        None => Client::connect(&endpoints).await?,
+    let token = cli.api_token.as_deref().filter(|t| !t.is_empty());
+    let endpoints =
+        if endpoints.is_empty() && cli.zenoh_config.is_none() { vec!["tcp/127.0.0.1:7447"] } else { endpoints };
+    let client = match (&cli.zenoh_config, token) {
+        (Some(path), Some(t)) => {
+            let mut c = zenoh::Config::from_file(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            if !endpoints.is_empty() {
+                c.insert_json5("connect/endpoints", &serde_json::to_string(&endpoints)?)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            }
+            Client::authenticate(&mut c, t)?;
+            Client::connect_with_config(c).await?
+        }
+        (Some(path), None) => Client::connect_with_config_file(path, &endpoints).await?,
+        (None, Some(t)) => Client::connect_with_token(&endpoints, t).await?,
+        (None, None) => Client::connect(&endpoints).await?,
     }
     .with_http(&cli.http)
     .with_api_token(cli.api_token.as_deref().unwrap_or_default());

@@ -3,6 +3,17 @@
 
 pub const ROOT: &str = "usm/v1";
 
+/// The Zenoh user name of usm-sim's user/password authentication: a server started with
+/// `--api-token T` accepts Zenoh peers that present user `usm` and password `T` (and
+/// presents them itself, so that a second server with the same token can join).
+pub const ZENOH_AUTH_USER: &str = "usm";
+
+/// The Zenoh config entries (key, json5 value) that present the token as credentials.
+pub fn zenoh_credentials(token: &str) -> [(&'static str, String); 2] {
+    let json = |s: &str| serde_json::to_string(s).unwrap_or_default();
+    [("transport/auth/usrpwd/user", json(ZENOH_AUTH_USER)), ("transport/auth/usrpwd/password", json(token))]
+}
+
 pub fn sim_root(id: &str) -> String {
     format!("{ROOT}/sims/{id}")
 }

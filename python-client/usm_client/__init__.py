@@ -34,6 +34,10 @@ class ClientError(Exception):
     """A request failed; the message says what and why (the server's reason when it gave one)."""
 
 
+#: The Zenoh user of usm-sim's user/password authentication (``usm_proto::keys::ZENOH_AUTH_USER``).
+ZENOH_AUTH_USER = "usm"
+
+
 def _key(sim: str, suffix: str) -> str:
     return f"usm/v1/sims/{sim}/{suffix}"
 
@@ -94,8 +98,9 @@ class Client:
             default silence after which :meth:`states` and :meth:`events` give up.
         zenoh_config: a Zenoh json5 config file used as it is (TLS, credentials, a router,
             the LowLatency transport of ``client-rs/zenoh-lowlatency-client.example.json5``).
-        api_token: the bearer token of a server started with ``--api-token`` (sent with every
-            REST request); default the ``USM_API_TOKEN`` environment variable.
+        api_token: the token of a server started with ``--api-token``: presented as Zenoh
+            credentials (such a server refuses sessions without them) and sent as the bearer
+            token of every REST request; default the ``USM_API_TOKEN`` environment variable.
 
     Raises:
         ClientError: when no endpoint can be reached (the message names them), or the config
@@ -115,12 +120,14 @@ class Client:
             conf.insert_json5("scouting/multicast/enabled", "false")
             conf.insert_json5("connect/endpoints", json.dumps(self.endpoints))
             conf.insert_json5("connect/timeout_ms", "3000")
+            self._authenticate(conf)
         else:
             try:
                 conf = zenoh.Config.from_file(os.fspath(zenoh_config))
                 if connect is not None:
                     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
                 self.endpoints = json.loads(conf.get_json("connect/endpoints"))
+                self._authenticate(conf)
             except Exception as e:  # zenoh raises its own ZError
                 reason = str(e).split(" at /")[0]  # zenoh appends its source location
                 raise ClientError(f"zenoh config {os.fspath(zenoh_config)}: {reason}") from e
@@ -134,6 +141,12 @@ class Client:
         self._lock = threading.Lock()
         self._rejections: dict[str, list[str]] = {}
         self._watched: dict[str, Subscription] = {}
+
+    def _authenticate(self, conf) -> None:
+        # The user name is usm_proto::keys::ZENOH_AUTH_USER (a test checks they agree).
+        if self.api_token:
+            conf.insert_json5("transport/auth/usrpwd/user", json.dumps(ZENOH_AUTH_USER))
+            conf.insert_json5("transport/auth/usrpwd/password", json.dumps(self.api_token))
 
     def close(self) -> None:
         """Close the Zenoh session."""

@@ -298,7 +298,12 @@ impl ServeConfig {
             },
             zenoh_config,
             demo: args.demo || file.demo.unwrap_or(false),
-            api_token: args.api_token.or(file.api_token).filter(|t| !t.is_empty()),
+            api_token: match args.api_token.or(file.api_token).filter(|t| !t.is_empty()) {
+                Some(t) if t.chars().any(|c| c.is_control() || c.is_whitespace()) => {
+                    anyhow::bail!("api_token: must not contain spaces or control characters")
+                }
+                t => t,
+            },
             limits: Limits {
                 max_sims: args.max_sims.or(file.max_sims).unwrap_or(d.max_sims),
                 max_links: args.max_links.or(file.max_links).unwrap_or(d.max_links),
@@ -362,6 +367,49 @@ pub fn zenoh_config(
         c.insert_json5("connect/endpoints", &serde_json::to_string(connect).unwrap_or_default()).map_err(zerr)?;
     }
     Ok(c)
+}
+
+/// A user/password dictionary file for Zenoh, removed when dropped (Zenoh reads it once,
+/// when the session opens).
+#[derive(Debug)]
+pub struct DictionaryFile(PathBuf);
+
+impl Drop for DictionaryFile {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// Protect the Zenoh side with the API token: Zenoh's user/password authentication, the
+/// token as the password of user [`usm_proto::keys::ZENOH_AUTH_USER`]. Peers without it
+/// cannot open a session with this server (Zenoh refuses the link), and this server
+/// presents it to the servers it connects to. A config that sets its own
+/// `transport/auth/usrpwd` is left as it is.
+pub fn protect_zenoh(c: &mut zenoh::Config, token: &str) -> anyhow::Result<Option<DictionaryFile>> {
+    let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh config: {e}");
+    let set = c.get_json("transport/auth/usrpwd/user").is_ok_and(|v| v.trim() != "null");
+    if set {
+        return Ok(None);
+    }
+    for (k, v) in usm_proto::keys::zenoh_credentials(token) {
+        c.insert_json5(k, &v).map_err(zerr)?;
+    }
+    let path = std::env::temp_dir().join(format!("usmd-{}-{}.zenoh-users", std::process::id(), random_id()));
+    {
+        use std::io::Write as _;
+        use std::os::unix::fs::OpenOptionsExt as _;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&path)
+            .map_err(|e| anyhow::anyhow!("writing the Zenoh user file {}: {e}", path.display()))?;
+        writeln!(f, "{}:{token}", usm_proto::keys::ZENOH_AUTH_USER)?;
+    }
+    let dict = DictionaryFile(path);
+    let file = serde_json::to_string(&dict.0.display().to_string()).unwrap_or_default();
+    c.insert_json5("transport/auth/usrpwd/dictionary_file", &file).map_err(zerr)?;
+    Ok(Some(dict))
 }
 
 fn random_id() -> String {

@@ -295,17 +295,26 @@ impl Replay {
         };
         let info = Arc::new(info);
         let i2 = info.clone();
+        // A query whose key has wildcards (`usm/v1/sims/*/control`) reaches every replay's
+        // queryable: each answers only its own key, so that nobody pauses every replay at once.
+        let own_info = keys::info(&sim_id);
         let info_q = session
-            .declare_queryable(keys::info(&sim_id))
+            .declare_queryable(own_info.clone())
             .callback(move |q| {
-                let _ = q.reply(q.key_expr().clone(), i2().encode_to_vec()).wait();
+                if q.key_expr().as_str() == own_info {
+                    let _ = q.reply(q.key_expr().clone(), i2().encode_to_vec()).wait();
+                }
             })
             .wait()
             .map_err(bus)?;
         let s2 = shared.clone();
+        let own_control = keys::control(&sim_id);
         let control_q = session
-            .declare_queryable(keys::control(&sim_id))
+            .declare_queryable(own_control.clone())
             .callback(move |q| {
+                if q.key_expr().as_str() != own_control {
+                    return;
+                }
                 let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                 let reply = match control(&s2, &payload) {
                     Ok(()) => v1::ControlReply { ok: true, error: String::new(), info: Some(info()) },

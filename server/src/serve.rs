@@ -35,7 +35,12 @@ pub async fn run(
         }
         None => None,
     };
-    let zc = config.zenoh()?;
+    let mut zc = config.zenoh()?;
+    // Zenoh reads the user file when the session opens; it is removed right after.
+    let users = match &config.api_token {
+        Some(token) => crate::config::protect_zenoh(&mut zc, token)?,
+        None => None,
+    };
     let mut limits = config.limits;
     if crate::config::is_lowlatency(&zc) {
         limits.max_message_bytes = Some(crate::config::LOWLATENCY_MAX_MESSAGE_BYTES);
@@ -46,6 +51,7 @@ pub async fn run(
         );
     }
     let session = zenoh::open(zc).await.map_err(|e| anyhow::anyhow!("opening the zenoh session: {e}"))?;
+    drop(users);
     // Idle CPUs that poll keep the caches warm: short bursts, every state published at once.
     let pacing = match (config.pacing, &cpu_latency) {
         (Some(PacingChoice::Fine), _) | (None, Some(_)) => Pacing::FINE,

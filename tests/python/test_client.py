@@ -207,18 +207,30 @@ def test_send_wrench_moves_a_wrench_mode_robot(client):
     client.delete(sim)
 
 
-def test_the_api_token_is_sent_with_rest_calls(tmp_path):
-    """Issue 16: REST calls could not send the bearer token."""
+def test_the_api_token_protects_both_doors_and_the_client_sends_it(tmp_path):
+    """Issue 16: REST calls could not send the bearer token, and the Zenoh side was open."""
     server = Server(tmp_path, ("--api-token", "s3cret"))
     try:
-        with Client(connect=[server.zenoh], http=server.http, timeout=5.0) as anonymous:
-            with pytest.raises(ClientError, match="401"):
-                anonymous.create(scenario())
+        # Without the token there is no Zenoh session with the server at all.
+        with pytest.raises(ClientError, match="cannot reach"):
+            Client(connect=[server.zenoh], http=server.http, timeout=5.0, api_token="")
         with Client(connect=[server.zenoh], http=server.http, timeout=5.0, api_token="s3cret") as c:
             sim = c.create(scenario())
+            time.sleep(0.3)
+            assert sim in c.list_sims()
+            assert c.pause(sim).status == pb.SIM_STATUS_PAUSED
+            c.api_token = None
+            with pytest.raises(ClientError, match="401"):
+                c.create(scenario())
+            c.api_token = "s3cret"
             c.delete(sim)
     finally:
         server.stop(15)
+
+
+def test_the_zenoh_user_name_is_the_servers():
+    text = (ROOT / "proto" / "src" / "keys.rs").read_text()
+    assert f'pub const ZENOH_AUTH_USER: &str = "{usm_client.ZENOH_AUTH_USER}";' in text
 
 
 def test_streams_give_up_after_the_client_timeout_by_default(client):

@@ -274,3 +274,111 @@ fn a_web_page_cannot_drive_the_server() {
     let (s, body) = raw_http(&named, "GET /healthz HTTP/1.1\r\nHost: sim.lab.example\r\nConnection: close\r\n\r\n");
     assert_eq!(s, 200, "{body}");
 }
+
+/// A Zenoh config of a client session to `endpoint`, with the token as credentials or not.
+fn zenoh_client_config(endpoint: &str, token: Option<&str>) -> zenoh::Config {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &serde_json::to_string(&[endpoint]).unwrap()).unwrap();
+    c.insert_json5("connect/timeout_ms", "2000").unwrap();
+    if let Some(t) = token {
+        usm_client::Client::authenticate(&mut c, t).unwrap();
+    }
+    c
+}
+
+/// Issue 16: with `--api-token`, REST was protected but any Zenoh peer could pause, reset,
+/// step, re-rate and command every simulation.
+#[test]
+fn with_an_api_token_the_zenoh_side_is_protected_too() {
+    use zenoh::Wait as _;
+    let a = Server::start("zauth", &["--api-token", "s3cret"]);
+    let id = {
+        let (s, v) = a.request_with(
+            "POST",
+            "/v1/sims",
+            Some(&scenario_text("paper-case-1.json")),
+            &[("authorization", "Bearer s3cret")],
+        );
+        assert_eq!(s, 201, "{v}");
+        v["id"].as_str().unwrap().to_owned()
+    };
+
+    // A peer without the token gets no session with the server: it sees nothing and steers
+    // nothing.
+    match zenoh::open(zenoh_client_config(&a.zenoh, None)).wait() {
+        Err(e) => assert!(!e.to_string().is_empty()),
+        Ok(anon) => {
+            assert!(live_sims(&anon).is_empty());
+            let pause = v1::ControlRequest { action: ControlAction::Pause as i32, ..Default::default() };
+            let _ = anon.get(format!("usm/v1/sims/{id}/control")).payload(pause.encode_to_vec()).wait();
+            std::thread::sleep(Duration::from_millis(300));
+            assert_eq!(a.sim(&id)["status"], "running");
+        }
+    }
+    let wrong = zenoh::open(zenoh_client_config(&a.zenoh, Some("guess"))).wait();
+    if let Ok(w) = wrong {
+        assert!(live_sims(&w).is_empty());
+    }
+
+    // With it, everything works, and a second server with the same token joins.
+    let b = Server::start("zauthb", &["--api-token", "s3cret", "--zenoh-connect", &a.zenoh]);
+    let (s, v) = b.request_with(
+        "POST",
+        "/v1/sims",
+        Some(&scenario_text("paper-case-2.json")),
+        &[("authorization", "Bearer s3cret")],
+    );
+    assert_eq!(s, 201, "{v}");
+    let on_b = v["id"].as_str().unwrap().to_owned();
+    let z = zenoh::open(zenoh_client_config(&a.zenoh, Some("s3cret"))).wait().unwrap();
+    assert!(eventually(T, || {
+        let live = live_sims(&z);
+        live.contains(&id) && live.contains(&on_b)
+    }));
+    let reply = control(&z, &on_b, v1::ControlRequest { action: ControlAction::Pause as i32, ..Default::default() });
+    assert!(reply.ok, "{reply:?}");
+    assert_eq!(b.sim(&on_b)["status"], "paused");
+
+    // The Rust client: connect_with_token for both doors.
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let c = usm_client::Client::connect_with_token(&[&a.zenoh], "s3cret").await.unwrap().with_http(&a.http);
+        assert!(c.list_sims().await.unwrap().contains(&id));
+        assert_eq!(c.pause(&id).await.unwrap().status, v1::SimStatus::Paused as i32);
+        let created = c.create(&scenario_text("paper-case-3.json")).await.unwrap();
+        c.delete(&created.id).await.unwrap();
+        c.close().await;
+    });
+}
+
+/// Issue 16: HTTP had no idle timeout and no connection cap: a client that opens
+/// connections and never finishes its headers held them for ever.
+#[test]
+fn idle_http_connections_are_closed_and_capped() {
+    let server = Server::start("slowloris", &["--http-idle-timeout", "1", "--max-connections", "4"]);
+    let addr = server.http.trim_start_matches("http://").to_owned();
+    let idle: Vec<TcpStream> = (0..4)
+        .map(|_| {
+            let mut s = TcpStream::connect(&addr).unwrap();
+            s.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n").unwrap(); // never ends
+            s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+            s
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(200));
+    // The cap is reached: a fifth connection waits until the idle ones are closed.
+    let t = Instant::now();
+    let (s, _) = raw_http(&server, &format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"));
+    assert_eq!(s, 200);
+    let waited = t.elapsed();
+    assert!(waited > Duration::from_millis(500) && waited < Duration::from_secs(4), "{waited:?}");
+    // Each idle connection was closed by the server (EOF or reset), not left open.
+    for mut s in idle {
+        let mut rest = Vec::new();
+        if let Err(e) = s.read_to_end(&mut rest) {
+            assert_ne!(e.kind(), std::io::ErrorKind::WouldBlock, "still open: {e}");
+        }
+    }
+}

@@ -389,13 +389,15 @@ fn api_token_protects_mutating_endpoints() {
     assert_eq!(s, 201, "{v}");
     let (s, _) = server.request("GET", "/v1/sims", None);
     assert_eq!(s, 200);
-    // The Rust client sends the token it is given.
+    // The Rust client sends the token it is given (on Zenoh too: without it, no session).
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
     rt.block_on(async {
-        let anonymous = usm_client::Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
+        assert!(usm_client::Client::connect(&[&server.zenoh]).await.is_err());
+        let c = usm_client::Client::connect_with_token(&[&server.zenoh], "s3cret").await.unwrap();
+        let anonymous = c.clone().with_http(&server.http).with_api_token("");
         let e = anonymous.create(&scenario_text("paper-case-1.json")).await.unwrap_err();
         assert!(e.to_string().contains("401"), "{e}");
-        let c = anonymous.with_api_token("s3cret");
+        let c = c.with_http(&server.http);
         let created = c.create(&scenario_text("paper-case-1.json")).await.unwrap();
         c.delete(&created.id).await.unwrap();
         c.close().await;

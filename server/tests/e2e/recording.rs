@@ -359,8 +359,18 @@ fn absurd_replay_options_are_refused_and_a_loop_never_spins() {
         }
     }
     assert!((30..=90).contains(&n), "{n} states in 1 s of a looped 0.2 s window");
-    // Its control takes the same ranges.
+    // A wildcard query reaches no replay's control: each answers its own key only.
     let id = v["id"].as_str().unwrap();
+    let pause = v1::ControlRequest { action: ControlAction::Pause as i32, ..Default::default() };
+    let replies = zenoh::Wait::wait(z.get("usm/v1/sims/*/control").payload(pause.encode_to_vec())).unwrap();
+    while let Ok(Some(r)) = replies.recv_timeout(Duration::from_secs(3)) {
+        if let Ok(s) = r.result() {
+            assert!(!s.key_expr().as_str().contains(".replay"), "a replay answered {}", s.key_expr());
+        }
+    }
+    let info = v1::SimInfo::decode(&*get_one(&z, &format!("usm/v1/sims/{id}/info"))).unwrap();
+    assert_eq!(info.status, SimStatus::Replay as i32, "{info:?}");
+    // Its control takes the same ranges.
     let reply = control(
         &z,
         id,
