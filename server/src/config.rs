@@ -287,6 +287,8 @@ impl ServeConfig {
             if args.allowed_hosts.is_empty() { file.allowed_hosts.unwrap_or_default() } else { args.allowed_hosts };
         allowed_hosts.extend(extra.into_iter().map(|h| h.trim().trim_matches(['[', ']']).to_ascii_lowercase()));
         allowed_hosts.retain(|h| !h.is_empty());
+        allowed_hosts.sort();
+        allowed_hosts.dedup();
         Ok(Self {
             http,
             allowed_hosts,

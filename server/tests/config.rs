@@ -16,6 +16,19 @@ fn example_config_parses() {
     assert!(!c.demo);
     assert_eq!(c.cpu_latency_us, None);
     assert!(c.zenoh().is_ok());
+    assert_eq!(c.limits, usm_server::config::Limits::default(), "the example shows the defaults");
+    assert_eq!(c.allowed_hosts, ["127.0.0.1", "::1", "localhost"]);
+}
+
+#[test]
+fn failpoints_parse_or_name_what_is_wrong() {
+    use usm_server::config::Failpoints;
+    let f = Failpoints::parse("step-panic=boom@30").unwrap();
+    assert_eq!(f.step_panic_of("boom"), Some(30));
+    assert_eq!(f.step_panic_of("other"), None);
+    assert!(Failpoints::parse("").unwrap().step_panic.is_none());
+    assert!(Failpoints::parse("step-panic=boom").unwrap_err().contains("step-panic=NAME@STEP"));
+    assert!(Failpoints::parse("crash").unwrap_err().contains("unknown failpoint"));
 }
 
 #[test]
