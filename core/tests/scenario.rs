@@ -233,3 +233,78 @@ fn hosting_numbers_have_one_range_with_accepted_ends() {
     let e = usm_core::scenario::in_range("rate", f64::NAN, 0.0, 1.0).unwrap_err();
     assert_eq!(e.field(), "rate");
 }
+
+/// Fuzz (seeded, bounded): scenario files with values replaced by extremes, wrong types and
+/// huge counts parse to a clear error or to a scenario that builds and steps; never a panic.
+#[test]
+fn mutated_scenarios_never_panic() {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::SmallRng::seed_from_u64(16);
+    let extremes = [
+        json!(1e-300),
+        json!(-1e-300),
+        json!(1e308),
+        json!(-1e308),
+        json!(0),
+        json!(-1),
+        json!(u64::MAX),
+        json!(4097),
+        json!(1e12),
+        json!("x"),
+        json!(null),
+        json!([]),
+        json!({}),
+        json!(true),
+        json!([1e308, -1e308]),
+    ];
+    // Every path to a scalar of a shipped scenario.
+    fn paths(v: &Value, prefix: Vec<String>, out: &mut Vec<Vec<String>>) {
+        match v {
+            Value::Object(m) => m.iter().for_each(|(k, x)| {
+                let mut p = prefix.clone();
+                p.push(k.clone());
+                out.push(p.clone());
+                paths(x, p, out);
+            }),
+            Value::Array(a) => a.iter().enumerate().for_each(|(i, x)| {
+                let mut p = prefix.clone();
+                p.push(i.to_string());
+                out.push(p.clone());
+                paths(x, p, out);
+            }),
+            _ => {}
+        }
+    }
+    let mut ok = 0;
+    for file in ["paper-case-1.json", "paper-case-4.json", "eel-gait.json", "open-loop-current.json"] {
+        let base: Value = serde_json::from_str(&std::fs::read_to_string(scenario_path(file)).unwrap()).unwrap();
+        let mut all = Vec::new();
+        paths(&base, Vec::new(), &mut all);
+        for _ in 0..400 {
+            let mut v = base.clone();
+            for _ in 0..rng.random_range(1..=3) {
+                let pointer: String = all[rng.random_range(0..all.len())].iter().map(|k| format!("/{k}")).collect();
+                if let Some(at) = v.pointer_mut(&pointer) {
+                    *at = extremes[rng.random_range(0..extremes.len())].clone();
+                }
+            }
+            match Scenario::from_json(&v.to_string()) {
+                Err(e) => assert!(!e.field().is_empty() || !e.reason().is_empty(), "{e}"),
+                Ok(s) => {
+                    if s.link_count() > 64 {
+                        continue; // valid but slow to step in a test
+                    }
+                    if let Ok(mut sim) = Simulation::new(&s) {
+                        for _ in 0..3 {
+                            if sim.step().is_err() {
+                                break;
+                            }
+                        }
+                        ok += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert!(ok > 50, "only {ok} mutated scenarios were valid: the mutations are too coarse to test stepping");
+}

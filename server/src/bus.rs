@@ -220,3 +220,36 @@ fn decode_control(payload: &[u8]) -> Result<Request, String> {
         _ => return Err(format!("unknown control action {}", req.action)),
     })
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// Fuzz (seeded, bounded): random control payloads decode to a request or an error that
+    /// says why; never a panic.
+    #[test]
+    fn random_control_payloads_never_panic() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(16);
+        let mut errors = 0;
+        for round in 0..2000 {
+            let payload: Vec<u8> = if round % 2 == 0 {
+                (0..rng.random_range(0..48)).map(|_| rng.random::<u8>()).collect()
+            } else {
+                v1::ControlRequest {
+                    action: rng.random_range(-2..10),
+                    steps: rng.random(),
+                    real_time_factor: f64::from_bits(rng.random()),
+                    seek_time_s: f64::from_bits(rng.random()),
+                }
+                .encode_to_vec()
+            };
+            if let Err(e) = decode_control(&payload) {
+                assert!(!e.is_empty());
+                errors += 1;
+            }
+        }
+        assert!(errors > 0);
+    }
+}

@@ -774,3 +774,93 @@ pub fn status_name(s: SimStatus) -> &'static str {
         SimStatus::Unspecified => "unspecified",
     }
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn hosted(mode: &str, clock: &str) -> Hosted {
+        let text = include_str!("../../scenarios/paper-case-1.json");
+        let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+        v["mode"] = serde_json::json!(mode);
+        v["clock"] = serde_json::json!(clock);
+        Hosted::new("t-1".into(), Scenario::from_json(&v.to_string()).unwrap()).unwrap()
+    }
+
+    /// Fuzz (seeded, bounded): random bytes and valid messages with extreme values on every
+    /// command key, in every mode: rejected with a reason or held; the next steps never panic.
+    #[test]
+    fn random_and_extreme_commands_never_panic() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(16);
+        let extremes = [0.0, -0.0, 1e-300, -1e-300, 1e308, -1e308, f64::NAN, f64::INFINITY, 1.0];
+        let kinds = [CommandKind::Effectors, CommandKind::Joints, CommandKind::Wrench, CommandKind::Actuation];
+        for (mode, clock) in
+            [("direct", "lockstep"), ("wrench", "lockstep"), ("direct", "fast"), ("server", "lockstep")]
+        {
+            let mut h = hosted(mode, clock);
+            for round in 0..400 {
+                let kind = kinds[round % kinds.len()];
+                let len = rng.random_range(0..20);
+                let picks: Vec<usize> = (0..3 * len).map(|_| rng.random_range(0..extremes.len())).collect();
+                let mut next = picks.chunks(len.max(1)).map(|c| c.iter().map(|&i| extremes[i]).collect::<Vec<f64>>());
+                let mut values = || next.next().unwrap_or_default();
+                let payload = match round % 5 {
+                    0 => (0..rng.random_range(0..64)).map(|_| rng.random::<u8>()).collect(),
+                    1 => v1::EffectorCommand { forces: values() }.encode_to_vec(),
+                    2 => v1::JointCommand { kind: rng.random_range(-1..4), values: values() }.encode_to_vec(),
+                    3 => {
+                        v1::ActuationCommand { forces: values(), joint_kind: 1, joint_values: values() }.encode_to_vec()
+                    }
+                    _ => {
+                        let w = values();
+                        let at = |i: usize| w.get(i).copied().unwrap_or(0.0);
+                        v1::WrenchCommand { wrench: Some(v1::Wrench { fx: at(0), fy: at(1), mz: at(2) }) }
+                            .encode_to_vec()
+                    }
+                };
+                let _ = h.command(kind, &payload, "k");
+                let _ = h.step(Instant::now());
+                if h.status == Status::Faulted {
+                    h.reset();
+                }
+            }
+            // Still a working simulation.
+            h.reset();
+            let before = h.sim().state().step;
+            h.step(Instant::now());
+            assert_eq!(h.sim().state().step, before + 1, "{mode}/{clock}");
+        }
+    }
+
+    #[test]
+    fn a_step_request_is_taken_step_by_step_and_cancelled() {
+        let mut h = hosted("server", "realtime");
+        assert!(h.request_steps(5).unwrap_err().contains("running on its clock"));
+        h.pause();
+        h.request_steps(5).unwrap();
+        assert!(h.is_scheduled() && !h.runs_on_clock());
+        assert!(h.request_steps(1).unwrap_err().contains("5 steps left"));
+        let mut states = 0;
+        for _ in 0..3 {
+            states += usize::from(h.step_pending(Instant::now()).state.is_some());
+        }
+        assert_eq!((h.steps_pending(), states), (2, 0), "a paused simulation publishes only the last state");
+        assert_eq!(h.cancel_steps(), 2);
+        assert!(!h.is_scheduled());
+        h.request_steps(2).unwrap();
+        h.step_pending(Instant::now());
+        assert!(h.step_pending(Instant::now()).state.is_some());
+        assert_eq!(h.sim().state().step, 5);
+    }
+
+    #[test]
+    fn seconds_never_panics() {
+        for s in [f64::NAN, -1.0, 0.0, 1e-300, 1e308, f64::INFINITY] {
+            let d = seconds(s);
+            let _ = Instant::now() + d;
+        }
+        assert_eq!(seconds(0.25), Duration::from_millis(250));
+    }
+}

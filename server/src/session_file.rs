@@ -37,6 +37,11 @@ pub struct RecordedMessage {
     pub data: Vec<u8>,
 }
 
+/// The record length limit of a small file (a compressed chunk may hold more than the file).
+const MIN_RECORD_LIMIT: usize = 64 << 20;
+/// The longest record read from any file.
+const MAX_RECORD_BYTES: usize = 1 << 30;
+
 /// A session file read into memory.
 #[derive(Debug, Clone)]
 pub struct RecordedSession {
@@ -58,38 +63,62 @@ impl RecordedSession {
             }
             return Err(SessionFileError::NotMcap { path: p });
         }
-        let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
+        // One pass with the sans-io reader and a record length limit: every length field of
+        // a file is untrusted (a damaged or crafted one claims exabytes), and the crate's
+        // `MessageStream` has no limit inside chunks: it allocated what a length said, and
+        // the process aborted (found by the mutated-recordings test).
+        use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
+        let limit = bytes.len().clamp(MIN_RECORD_LIMIT, MAX_RECORD_BYTES);
+        let mut reader = LinearReader::new_with_options(
+            LinearReaderOptions::default().with_skip_end_magic(true).with_record_length_limit(limit),
+        );
         let mut metadata = BTreeMap::new();
         let mut truncated = None;
-        let reader = mcap::read::LinearReader::new_with_options(&bytes, options)
-            .map_err(|source| SessionFileError::Mcap { path: p.clone(), source })?;
-        for record in reader {
+        let mut messages = Vec::new();
+        let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
+        let mut channels: BTreeMap<u16, (String, u16, String)> = BTreeMap::new();
+        let mut fed = 0usize;
+        while let Some(event) = reader.next_event() {
+            let record = match event {
+                Ok(LinearReadEvent::ReadRequest(n)) => {
+                    let n = n.min(bytes.len() - fed);
+                    reader.insert(n).copy_from_slice(&bytes[fed..fed + n]);
+                    reader.notify_read(n);
+                    fed += n;
+                    continue;
+                }
+                Ok(LinearReadEvent::Record { data, opcode }) => mcap::parse_record(opcode, data),
+                Err(e) => Err(e),
+            };
             match record {
                 Ok(mcap::records::Record::Metadata(m)) => {
                     metadata.insert(m.name, m.metadata);
                 }
+                Ok(mcap::records::Record::Schema { header, .. }) => {
+                    schemas.insert(header.id, header.name);
+                }
+                Ok(mcap::records::Record::Channel(c)) => {
+                    channels.insert(c.id, (c.topic, c.schema_id, c.message_encoding));
+                }
+                Ok(mcap::records::Record::Message { header, data }) => {
+                    let Some((topic, schema_id, encoding)) = channels.get(&header.channel_id) else {
+                        truncated = Some(format!("a message of unknown channel {}", header.channel_id));
+                        break;
+                    };
+                    messages.push(RecordedMessage {
+                        topic: topic.clone(),
+                        schema: schemas.get(schema_id).cloned().unwrap_or_default(),
+                        encoding: encoding.clone(),
+                        log_time_ns: header.log_time,
+                        publish_time_ns: header.publish_time,
+                        data: data.into_owned(),
+                    });
+                }
+                // The summary repeats schemas and channels; the data section ends here.
+                Ok(mcap::records::Record::DataEnd(_)) => break,
                 Ok(_) => {}
                 Err(e) => {
                     truncated = Some(e.to_string());
-                    break;
-                }
-            }
-        }
-        let mut messages = Vec::new();
-        let stream = mcap::MessageStream::new_with_options(&bytes, options)
-            .map_err(|source| SessionFileError::Mcap { path: p.clone(), source })?;
-        for m in stream {
-            match m {
-                Ok(m) => messages.push(RecordedMessage {
-                    topic: m.channel.topic.clone(),
-                    schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
-                    encoding: m.channel.message_encoding.clone(),
-                    log_time_ns: m.log_time,
-                    publish_time_ns: m.publish_time,
-                    data: m.data.into_owned(),
-                }),
-                Err(e) => {
-                    truncated.get_or_insert_with(|| e.to_string());
                     break;
                 }
             }

@@ -709,3 +709,47 @@ fn downloads_and_replays_are_bounded_and_a_slow_client_does_not_hold_shutdown() 
     assert_eq!(recorded.len(), 1, "{recorded:?}");
     assert!(topics(&recorded[0]).values().sum::<u64>() > 10, "closed with summary and index");
 }
+
+/// Fuzz (seeded, bounded): the recording reader, `usmd recover`'s and the replays', on
+/// mutated and cut copies of a real recording: a clear error or what is readable, never a
+/// panic.
+#[test]
+fn mutated_recordings_never_panic_the_reader() {
+    use rand::{Rng, SeedableRng};
+    let dir = scratch("mutated");
+    let good = dir.join("good.mcap");
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
+    let (code, out, err) =
+        usmd(&["run", scenario.to_str().unwrap(), "--duration", "1", "--quiet", "--record", good.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    let bytes = std::fs::read(&good).unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(16);
+    let path = dir.join("m.mcap");
+    let (mut read, mut refused) = (0, 0);
+    for round in 0..300 {
+        let mut b = bytes.clone();
+        match round % 3 {
+            0 => b.truncate(rng.random_range(0..b.len())),
+            1 => {
+                for _ in 0..rng.random_range(1..8) {
+                    let i = rng.random_range(0..b.len());
+                    b[i] = rng.random();
+                }
+            }
+            _ => {
+                // A length field blown up: 8 bytes of 0xff somewhere.
+                let i = rng.random_range(0..b.len().saturating_sub(8));
+                b[i..i + 8].fill(0xff);
+            }
+        }
+        std::fs::write(&path, &b).unwrap();
+        match usm_server::session_file::RecordedSession::read(&path) {
+            Ok(_) => read += 1,
+            Err(e) => {
+                assert!(!e.to_string().is_empty());
+                refused += 1;
+            }
+        }
+    }
+    assert!(read > 0 && refused > 0, "read {read}, refused {refused}");
+}
