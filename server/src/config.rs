@@ -342,6 +342,9 @@ impl ServeConfig {
     }
 }
 
+/// The largest message usmd's default Zenoh config reassembles [bytes].
+pub const MAX_ZENOH_MESSAGE_BYTES: usize = 16 << 20;
+
 /// A user's Zenoh config file as it is, else peer mode with no listener and multicast
 /// scouting off; then the explicit listen and connect endpoints, which override the file's.
 pub fn zenoh_config(
@@ -359,6 +362,9 @@ pub fn zenoh_config(
             c.insert_json5("mode", "\"peer\"").map_err(zerr)?;
             c.insert_json5("scouting/multicast/enabled", "false").map_err(zerr)?;
             c.insert_json5("listen/endpoints", "[]").map_err(zerr)?;
+            // Zenoh reassembles messages of up to 1 GiB by default: a peer could make usmd
+            // hold that much per message. No usm-sim message comes near 16 MiB.
+            c.insert_json5("transport/link/rx/max_message_size", &MAX_ZENOH_MESSAGE_BYTES.to_string()).map_err(zerr)?;
             c
         }
     };

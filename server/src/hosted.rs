@@ -15,6 +15,9 @@ use usm_proto::{check_values, decode, CommandError, Message};
 use crate::record::{log_time_ns, wall_ns, Recording, Topic};
 use crate::rtf::RtfMeter;
 
+/// The largest command payload accepted [bytes]: a 4096-link robot's command is under 80 KB.
+pub const MAX_COMMAND_BYTES: usize = 1 << 20;
+
 /// Default watchdog timeout of `wrench` and `direct` simulations [s].
 pub const DEFAULT_WATCHDOG_S: f64 = 0.5;
 
@@ -428,8 +431,15 @@ impl Hosted {
 
     /// Decode, check and hold a client command. In lockstep, the command also takes a step.
     pub fn command(&mut self, kind: CommandKind, payload: &[u8], key: &str) -> Result<StepOutput, v1::Event> {
+        if payload.len() > MAX_COMMAND_BYTES {
+            self.commands_rejected += 1;
+            let why = format!("{} bytes exceed the limit of {MAX_COMMAND_BYTES} bytes for a command", payload.len());
+            let ev = self.event(EventKind::CommandRejected, format!("rejected {}: {why}", kind.suffix()), key);
+            self.record_event(&ev);
+            return Err(ev);
+        }
         match self.apply_command(kind, payload) {
-            Ok(()) => {
+            Ok(canonical) => {
                 // Recorded as applied: at the state the next step starts from.
                 let topic = match kind {
                     CommandKind::Effectors => Topic::Effectors,
@@ -437,7 +447,8 @@ impl Hosted {
                     CommandKind::Wrench => Topic::Wrench,
                     CommandKind::Actuation => Topic::Actuation,
                 };
-                self.record(topic, payload.to_vec());
+                // The command as understood (re-encoded: unknown fields are not recorded).
+                self.record(topic, canonical);
                 self.last_command = Some(Instant::now());
                 let mut out = StepOutput::default();
                 if self.watchdog_tripped {
@@ -475,30 +486,37 @@ impl Hosted {
         )))
     }
 
-    fn apply_command(&mut self, kind: CommandKind, payload: &[u8]) -> Result<(), CommandError> {
+    /// Decode, check and hold a command; returns it re-encoded (what is recorded).
+    fn apply_command(&mut self, kind: CommandKind, payload: &[u8]) -> Result<Vec<u8>, CommandError> {
         let model = self.sim.model();
         let (r, nj) = (model.effector_count(), model.joint_count());
-        match kind {
+        Ok(match kind {
             CommandKind::Effectors => {
                 let c: v1::EffectorCommand = decode("EffectorCommand", payload)?;
                 self.require_mode(RunMode::Direct, "effector")?;
                 check_values("forces", &c.forces, r)?;
+                let canonical = c.encode_to_vec();
                 self.effectors = Some(c.forces);
+                canonical
             }
             CommandKind::Joints => {
                 let c: v1::JointCommand = decode("JointCommand", payload)?;
                 self.require_mode(RunMode::Direct, "joint")?;
                 check_values("values", &c.values, nj)?;
+                let canonical = c.encode_to_vec();
                 self.joints = Some(self.joint_hold(c.kind, c.values)?);
+                canonical
             }
             CommandKind::Actuation => {
                 let c: v1::ActuationCommand = decode("ActuationCommand", payload)?;
                 self.require_mode(RunMode::Direct, "actuation")?;
                 check_values("forces", &c.forces, r)?;
                 check_values("joint_values", &c.joint_values, nj)?;
+                let canonical = c.encode_to_vec();
                 let hold = self.joint_hold(c.joint_kind, c.joint_values)?;
                 self.effectors = Some(c.forces);
                 self.joints = Some(hold);
+                canonical
             }
             CommandKind::Wrench => {
                 let c: v1::WrenchCommand = decode("WrenchCommand", payload)?;
@@ -507,9 +525,9 @@ impl Hosted {
                     c.wrench.ok_or_else(|| CommandError::Invalid("the wrench field is missing".into()))?.into();
                 check_values("wrench", &w, 3)?;
                 self.wrench = Some(w);
+                c.encode_to_vec()
             }
-        }
-        Ok(())
+        })
     }
 
     fn joint_hold(&self, kind: i32, values: Vec<f64>) -> Result<JointHold, CommandError> {

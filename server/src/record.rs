@@ -48,6 +48,9 @@ pub const SCENARIO_METADATA: &str = "usm.scenario";
 pub const SESSION_METADATA: &str = "usm.session";
 /// Messages the recorder thread may have queued before new ones are dropped.
 pub const QUEUE_CAPACITY: usize = 65_536;
+/// Bytes of messages the recorder thread may have queued (all recordings together) before
+/// new ones are dropped: the queue is bounded in memory, not only in messages.
+pub const QUEUE_BYTES: usize = 256 << 20;
 /// Longest time a recorded message waits in memory before it is in the file.
 pub const FLUSH_INTERVAL: Duration = Duration::from_millis(250);
 /// Uncompressed chunk size at which a chunk is closed early.
@@ -501,6 +504,8 @@ pub fn recording_failures() -> u64 {
 #[derive(Debug)]
 pub struct Recorder {
     tx: SyncSender<Job>,
+    /// Bytes of message data queued and not yet written.
+    queued_bytes: Arc<std::sync::atomic::AtomicUsize>,
     thread: Mutex<Option<JoinHandle<()>>>,
     next_id: std::sync::atomic::AtomicU64,
 }
@@ -508,8 +513,15 @@ pub struct Recorder {
 impl Recorder {
     pub fn start() -> std::io::Result<Arc<Self>> {
         let (tx, rx) = sync_channel(QUEUE_CAPACITY);
-        let thread = std::thread::Builder::new().name("usm-recorder".into()).spawn(move || run(&rx))?;
-        Ok(Arc::new(Self { tx, thread: Mutex::new(Some(thread)), next_id: std::sync::atomic::AtomicU64::new(1) }))
+        let queued_bytes = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let q = queued_bytes.clone();
+        let thread = std::thread::Builder::new().name("usm-recorder".into()).spawn(move || run(&rx, &q))?;
+        Ok(Arc::new(Self {
+            tx,
+            queued_bytes,
+            thread: Mutex::new(Some(thread)),
+            next_id: std::sync::atomic::AtomicU64::new(1),
+        }))
     }
 
     /// Hand a created session file to the recorder thread.
@@ -525,7 +537,16 @@ impl Recorder {
         self.tx
             .send(Job::Open { id, file: Box::new(file), limits, ended: ended.clone() })
             .map_err(|_| RecordError::Stopped)?;
-        Ok(Recording { id, path, tx: self.tx.clone(), lost: 0, blocking: false, ended, closed: false })
+        Ok(Recording {
+            id,
+            path,
+            tx: self.tx.clone(),
+            queued_bytes: self.queued_bytes.clone(),
+            lost: 0,
+            blocking: false,
+            ended,
+            closed: false,
+        })
     }
 
     /// Like [`Recorder::attach`], but recording waits for queue space instead of dropping
@@ -552,6 +573,7 @@ pub struct Recording {
     id: u64,
     path: PathBuf,
     tx: SyncSender<Job>,
+    queued_bytes: Arc<std::sync::atomic::AtomicUsize>,
     /// Messages dropped because the queue was full.
     pub lost: u64,
     blocking: bool,
@@ -576,16 +598,28 @@ impl Recording {
 
     /// Queue a message without blocking; a full queue drops it and counts the loss.
     pub fn record(&mut self, topic: Topic, log_ns: u64, publish_ns: u64, data: Vec<u8>) {
+        use std::sync::atomic::Ordering;
+        let len = data.len();
         let job = Job::Message { id: self.id, topic, log_ns, publish_ns, data, lost: self.lost };
         if self.blocking {
+            self.queued_bytes.fetch_add(len, Ordering::AcqRel);
             if self.tx.send(job).is_err() {
+                self.queued_bytes.fetch_sub(len, Ordering::AcqRel);
                 self.lost += 1;
             }
             return;
         }
+        if self.queued_bytes.fetch_add(len, Ordering::AcqRel).saturating_add(len) > QUEUE_BYTES {
+            self.queued_bytes.fetch_sub(len, Ordering::AcqRel);
+            self.lost += 1;
+            return;
+        }
         match self.tx.try_send(job) {
             Ok(()) => {}
-            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => self.lost += 1,
+            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
+                self.queued_bytes.fetch_sub(len, Ordering::AcqRel);
+                self.lost += 1;
+            }
         }
     }
 
@@ -622,7 +656,7 @@ struct Open {
     ended: Arc<Ended>,
 }
 
-fn run(rx: &Receiver<Job>) {
+fn run(rx: &Receiver<Job>, queued_bytes: &std::sync::atomic::AtomicUsize) {
     let mut files: HashMap<u64, Open> = HashMap::new();
     let mut failed: HashMap<u64, String> = HashMap::new();
     // A file is ended (by an error or a limit) where it happens; the simulation hears of it
@@ -642,6 +676,7 @@ fn run(rx: &Receiver<Job>) {
                 files.insert(id, Open { file, limits, ended });
             }
             Ok(Job::Message { id, topic, log_ns, publish_ns, data, lost }) => {
+                queued_bytes.fetch_sub(data.len(), std::sync::atomic::Ordering::AcqRel);
                 if let Some(open) = files.get_mut(&id) {
                     if let Err(e) = open.file.write(topic, log_ns, publish_ns, &data, lost) {
                         fail(&mut failed, id, open, e.to_string());
@@ -762,10 +797,12 @@ mod tests {
             ended: Default::default(),
         })
         .unwrap();
+        let queued = Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let mut rec = Recording {
             id: 1,
             path: path.clone(),
             tx,
+            queued_bytes: queued.clone(),
             lost: 0,
             blocking: false,
             ended: Default::default(),
@@ -776,7 +813,7 @@ mod tests {
         rec.record(Topic::Events, 10, 2, ev(1));
         rec.record(Topic::Events, 20, 3, ev(2));
         assert_eq!(rec.lost, 2);
-        let thread = std::thread::spawn(move || run(&rx));
+        let thread = std::thread::spawn(move || run(&rx, &queued));
         // Wait for queue space this time (the thread has only just started draining), so that
         // this message gets through and carries the loss count.
         rec.blocking = true;
@@ -803,5 +840,35 @@ mod tests {
         assert_eq!(log_time_ns(1, 100), 10_000_000);
         assert_eq!(log_time_ns(6000, 100), 60_000_000_000);
         assert_eq!(log_time_ns(1, 3), 333_333_333);
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod queue_bytes_tests {
+    use super::*;
+
+    /// The queue is bounded in bytes too: a message that would take the queued bytes of all
+    /// recordings past QUEUE_BYTES is dropped and counted, whatever the message count.
+    #[test]
+    fn a_queue_full_of_bytes_drops_and_counts() {
+        let (tx, rx) = sync_channel(QUEUE_CAPACITY);
+        let queued = Arc::new(std::sync::atomic::AtomicUsize::new(QUEUE_BYTES - 10));
+        let mut rec = Recording {
+            id: 1,
+            path: PathBuf::from("x.mcap"),
+            tx,
+            queued_bytes: queued.clone(),
+            lost: 0,
+            blocking: false,
+            ended: Default::default(),
+            closed: true,
+        };
+        rec.record(Topic::Events, 0, 0, vec![0; 100]);
+        assert_eq!(rec.lost, 1);
+        rec.record(Topic::Events, 0, 0, vec![0; 10]);
+        assert_eq!(rec.lost, 1);
+        assert_eq!(queued.load(std::sync::atomic::Ordering::Relaxed), QUEUE_BYTES);
+        assert!(rx.try_recv().is_ok());
     }
 }

@@ -382,3 +382,18 @@ fn idle_http_connections_are_closed_and_capped() {
         }
     }
 }
+
+/// A command far larger than any robot's is refused before it is decoded or recorded.
+#[test]
+fn an_oversized_command_is_refused_with_its_size() {
+    use zenoh::Wait as _;
+    let server = Server::start("bigcmd", &[]);
+    let z = client(&[&server.zenoh]);
+    let id = server.create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})));
+    let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
+    std::thread::sleep(Duration::from_millis(300));
+    z.put(format!("usm/v1/sims/{id}/cmd/effectors"), vec![0u8; 2 << 20]).wait().unwrap();
+    let ev = events.wait_for(T, |e| e.kind == EventKind::CommandRejected as i32);
+    assert!(ev.message.contains("exceed the limit of 1048576 bytes"), "{}", ev.message);
+    assert_eq!(server.sim(&id)["step"], 0);
+}
