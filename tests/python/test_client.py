@@ -242,3 +242,39 @@ def test_streams_give_up_after_the_client_timeout_by_default(client):
             next(c.events(sim))
         assert time.monotonic() - t0 < 5
         c.delete(sim)
+
+
+def test_control_reset_rate_and_event_subscription(client):
+    sim = client.create(scenario())
+    got = []
+    sub = client.subscribe_events(sim, got.append)
+    time.sleep(0.3)
+    info = client.control(sim, pb.CONTROL_ACTION_PAUSE)
+    assert info.status == pb.SIM_STATUS_PAUSED
+    assert client.set_real_time_factor(sim, 2.0).real_time_factor == 2.0
+    client.step(sim, 10)
+    assert client.reset(sim).step == 0
+    with pytest.raises(ClientError, match="real_time_factor"):
+        client.set_real_time_factor(sim, 1e-300)
+    deadline = time.monotonic() + 10
+    while len(got) < 3 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    sub.close()
+    kinds = {e.kind for e in got}
+    assert {pb.EVENT_KIND_PAUSED, pb.EVENT_KIND_RATE_CHANGED, pb.EVENT_KIND_RESET} <= kinds, got
+    client.delete(sim)
+
+
+def test_every_public_python_client_method_is_called_by_a_test():
+    """The public API listed by introspection: a method no test calls fails here."""
+    import inspect
+    import re
+
+    text = "".join(p.read_text() for p in pathlib.Path(__file__).parent.glob("*.py"))
+    text += (ROOT / "examples" / "los_controller.py").read_text()
+    names = set()
+    for cls in (usm_client.Client, usm_client.MessageStream, usm_client.Subscription):
+        names |= {n for n, _ in inspect.getmembers(cls, inspect.isfunction) if not n.startswith("_")}
+    names |= {n for n in usm_client.__all__ if inspect.isfunction(getattr(usm_client, n))}
+    missing = sorted(n for n in names if not re.search(r"[.\s(]" + n + r"\(", text))
+    assert not missing, f"public methods no test calls: {missing}"

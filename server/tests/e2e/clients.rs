@@ -365,3 +365,89 @@ fn the_shipped_lowlatency_configs_carry_the_whole_interface() {
     let _ = std::fs::remove_file(&log_path);
     assert!(log.contains("Will use LowLatency transport"), "usmd did not negotiate LowLatency; its log:\n{log}");
 }
+
+/// Every public method of the Rust client against a real server, where no other test calls
+/// it (the listing test below keeps it so).
+#[test]
+fn every_rust_client_method_works_against_a_real_server() {
+    let server = Server::start("api", &[]);
+    rt().block_on(async {
+        let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
+        assert_eq!(client.endpoints(), [server.zenoh.clone()]);
+        assert!(client.session().zid().to_string().len() > 4);
+        let direct = client
+            .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
+            .await
+            .unwrap()
+            .id;
+        let mut states = client.subscribe_state(&direct).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        client.send_joints(&direct, usm_client::JointCommandKind::Setpoints, &[0.01; 15]).await.unwrap();
+        let s = states.recv().await.unwrap();
+        assert_eq!(s.step, 1);
+        client
+            .send_actuation(&direct, &[1.0, 0.0, 0.0], usm_client::JointCommandKind::Torques, &[0.0; 15])
+            .await
+            .unwrap();
+        let s = states.recv().await.unwrap();
+        assert_eq!((s.step, s.effector_forces[0]), (2, 1.0));
+        // The remote stack's one step, by hand.
+        let info = client.info(&direct).await.unwrap();
+        let mut stack = remote::RemoteStack::from_info(&info).unwrap();
+        match stack.command_for(info.state.as_ref().unwrap()).unwrap() {
+            remote::RemoteCommand::Actuation { forces_n, joint_values, .. } => {
+                assert_eq!((forces_n.len(), joint_values.len()), (3, 15));
+            }
+            other => panic!("{other:?}"),
+        }
+
+        let wrench = client
+            .create(&scenario_with("paper-case-1.json", json!({"mode": "wrench", "clock": "lockstep"})))
+            .await
+            .unwrap()
+            .id;
+        let mut ws = client.subscribe_state(&wrench).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        client.send_wrench(&wrench, [10.0, 0.0, 0.0]).await.unwrap();
+        assert_eq!(ws.recv().await.unwrap().step, 1);
+        client.check(&wrench).unwrap();
+
+        let live = client.create(&scenario_text("paper-case-2.json")).await.unwrap().id;
+        let ctl = v1::ControlRequest { action: v1::ControlAction::Pause as i32, ..Default::default() };
+        assert_eq!(client.control(&live, ctl).await.unwrap().status, v1::SimStatus::Paused as i32);
+        assert_eq!(client.set_real_time_factor(&live, 2.0).await.unwrap().real_time_factor, 2.0);
+        assert_eq!(client.resume(&live).await.unwrap().status, v1::SimStatus::Running as i32);
+        for id in [direct, wrench, live] {
+            client.delete(&id).await.unwrap();
+        }
+        client.close().await;
+    });
+}
+
+/// The Rust client's public API, listed from its source: each method must be called by a
+/// test somewhere (e2e or the CLI's), so that none is added untested.
+#[test]
+fn every_public_rust_client_method_is_called_by_a_test() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let read = |p: &str| std::fs::read_to_string(root.join(p)).unwrap();
+    let mut tests = String::new();
+    for dir in ["server/tests/e2e", "client-rs/tests"] {
+        for e in std::fs::read_dir(root.join(dir)).unwrap() {
+            tests.push_str(&std::fs::read_to_string(e.unwrap().path()).unwrap());
+        }
+    }
+    let mut missing = Vec::new();
+    for src in ["client-rs/src/lib.rs", "client-rs/src/remote.rs"] {
+        for line in read(src).lines() {
+            let line = line.trim_start();
+            let Some(rest) = line.strip_prefix("pub fn ").or_else(|| line.strip_prefix("pub async fn ")) else {
+                continue;
+            };
+            let name: String = rest.chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+            if !tests.contains(&format!(".{name}(")) && !tests.contains(&format!("::{name}(")) {
+                missing.push(format!("{src}: {name}"));
+            }
+        }
+    }
+    assert!(missing.is_empty(), "public methods no test calls: {missing:?}");
+}
