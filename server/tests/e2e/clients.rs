@@ -373,7 +373,7 @@ fn every_rust_client_method_works_against_a_real_server() {
     let server = Server::start("api", &[]);
     rt().block_on(async {
         let client = Client::connect(&[&server.zenoh]).await.unwrap().with_http(&server.http);
-        assert_eq!(client.endpoints(), [server.zenoh.clone()]);
+        assert_eq!(client.endpoints(), std::slice::from_ref(&server.zenoh));
         assert!(client.session().zid().to_string().len() > 4);
         let direct = client
             .create(&scenario_with("paper-case-1.json", json!({"mode": "direct", "clock": "lockstep"})))
