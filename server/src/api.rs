@@ -91,6 +91,7 @@ impl From<RegistryError> for Problem {
             }
             RegistryError::Conflict(_) => Problem::new(StatusCode::CONFLICT, e.to_string()),
             RegistryError::Forbidden(_) => Problem::new(StatusCode::FORBIDDEN, e.to_string()),
+            RegistryError::Full(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
             RegistryError::Bus(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
             // The disk or the recorder failed: the server's problem, not the request's.
             RegistryError::Recording(_) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),

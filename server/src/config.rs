@@ -59,6 +59,11 @@ pub struct ServeArgs {
     /// is closed (default 30).
     #[arg(long, env = "USMD_HTTP_IDLE_TIMEOUT")]
     pub http_idle_timeout: Option<f64>,
+    /// CPU budget of the running realtime simulations [cores] (default 0.8 per worker): a
+    /// simulation whose measured step cost would take the total past it is refused (503)
+    /// instead of making every simulation late.
+    #[arg(long, env = "USMD_MAX_LOAD")]
+    pub max_load: Option<f64>,
     /// Most replays running at once (default 16).
     #[arg(long, env = "USMD_MAX_REPLAYS")]
     pub max_replays: Option<usize>,
@@ -127,6 +132,7 @@ pub struct FileConfig {
     pub max_body_bytes: Option<usize>,
     pub max_connections: Option<usize>,
     pub http_idle_timeout: Option<f64>,
+    pub max_load: Option<f64>,
     pub max_replays: Option<usize>,
     pub max_downloads: Option<usize>,
     pub max_recording_bytes: Option<u64>,
@@ -152,6 +158,8 @@ pub struct Limits {
     pub max_message_bytes: Option<usize>,
     pub max_connections: usize,
     pub http_idle_s: f64,
+    /// CPU budget of running realtime simulations [cores].
+    pub max_load: f64,
     pub max_replays: usize,
     pub max_downloads: usize,
     pub max_recording_bytes: u64,
@@ -169,6 +177,7 @@ impl Default for Limits {
             max_message_bytes: None,
             max_connections: 256,
             http_idle_s: 30.0,
+            max_load: 1.6,
             max_replays: 16,
             max_downloads: 8,
             max_recording_bytes: 4 << 30,
@@ -314,6 +323,11 @@ impl ServeConfig {
                 max_message_bytes: None,
                 max_connections: args.max_connections.or(file.max_connections).unwrap_or(d.max_connections).max(1),
                 http_idle_s: args.http_idle_timeout.or(file.http_idle_timeout).unwrap_or(d.http_idle_s),
+                max_load: args
+                    .max_load
+                    .or(file.max_load)
+                    .filter(|x| x.is_finite() && *x > 0.0)
+                    .unwrap_or(0.8 * workers as f64),
                 max_replays: args.max_replays.or(file.max_replays).unwrap_or(d.max_replays),
                 max_downloads: args.max_downloads.or(file.max_downloads).unwrap_or(d.max_downloads).max(1),
                 max_recording_bytes: args

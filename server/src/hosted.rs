@@ -144,6 +144,9 @@ pub struct Hosted {
     /// Steps a step request asked for and the scheduler has not taken yet: it takes them
     /// one per turn between the other simulations' steps, never all at once under this lock.
     steps_pending: u64,
+    /// Estimated wall time of one step [s] (measured when the simulation was admitted), for
+    /// the server's load budget.
+    pub step_cost_s: f64,
     /// Test failpoint (`USMD_FAILPOINTS`): the step from this step number on panics, as a bug
     /// in the step would, so that the tests can show that a panic faults only its simulation.
     pub panic_at_step: Option<u64>,
@@ -218,6 +221,7 @@ impl Hosted {
             late_steps: 0,
             steps_taken: 0,
             steps_pending: 0,
+            step_cost_s: 0.0,
             panic_at_step: None,
             recording: None,
             recording_lost_before: 0,
@@ -322,6 +326,26 @@ impl Hosted {
     /// Whether the scheduler has work for it: its clock, or the steps of a step request.
     pub fn is_scheduled(&self) -> bool {
         self.runs_on_clock() || self.steps_pending > 0
+    }
+
+    /// The CPU this simulation takes while it runs [cores]: its step cost times the steps a
+    /// second its realtime clock asks for. Fast and lockstep clocks take what is left (their
+    /// steps only fill the time between the realtime deadlines), paused ones nothing.
+    pub fn load_cores(&self) -> f64 {
+        if self.runs_on_clock() {
+            self.load_cores_at(self.real_time_factor)
+        } else {
+            0.0
+        }
+    }
+
+    /// What it takes while running at a real-time factor (to check a change or a resume
+    /// before it is made) [cores].
+    pub fn load_cores_at(&self, real_time_factor: f64) -> f64 {
+        if self.clock != ClockMode::Realtime {
+            return 0.0;
+        }
+        self.step_cost_s * f64::from(self.sim.step_hz()) * real_time_factor
     }
 
     /// Steps of a step request not taken yet.

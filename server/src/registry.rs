@@ -190,6 +190,9 @@ pub enum RegistryError {
     Conflict(String),
     #[error("{0}")]
     Forbidden(String),
+    /// The server has no CPU left for this (503): its realtime simulations would get late.
+    #[error("the server is full: {0}")]
+    Full(String),
     #[error("zenoh: {0}")]
     Bus(String),
     #[error("recording: {0}")]
@@ -246,6 +249,35 @@ pub fn recording_file(path: &std::path::Path, name: &str) -> Result<std::fs::Met
         }
         Ok(m) if m.is_file() => Ok(m),
         Ok(_) | Err(_) => Err(RegistryError::NotFound(format!("recording {name}"))),
+    }
+}
+
+/// The most one simulation may take [cores]: one worker thread, with room for its bursts.
+const MAX_CORES_PER_SIMULATION: f64 = 0.9;
+/// Steps a new simulation takes on a copy to estimate its cost; the fastest of the second
+/// half counts (the first steps are dearer, preemption only makes a step slower).
+const PROBE_STEPS: usize = 40;
+
+/// The wall time of one of the simulation's steps [s], measured on a copy of it.
+fn probe_step_cost(h: &Hosted) -> f64 {
+    if h.clock != usm_core::scenario::ClockMode::Realtime {
+        return 0.0;
+    }
+    let mut sim = h.sim().clone();
+    let mut best = f64::INFINITY;
+    for k in 0..PROBE_STEPS {
+        let t = Instant::now();
+        if sim.step().is_err() {
+            break;
+        }
+        if k >= PROBE_STEPS / 2 {
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+    }
+    if best.is_finite() {
+        best
+    } else {
+        0.0
     }
 }
 
@@ -393,6 +425,8 @@ impl Registry {
         let record = scenario.record == Some(true);
         let mut hosted = Hosted::new(id.clone(), scenario)?;
         hosted.panic_at_step = self.failpoints.step_panic_of(&hosted.scenario.name);
+        hosted.step_cost_s = probe_step_cost(&hosted);
+        self.admit(hosted.load_cores(), 0.0)?;
         if let Some(max) = l.max_message_bytes {
             let largest = hosted.info(&self.server_id).encoded_len().max(hosted.state_message().encoded_len());
             if largest > max {
@@ -460,6 +494,36 @@ impl Registry {
         Ok(entry)
     }
 
+    /// The CPU the running realtime simulations take [cores], by their admission estimates.
+    pub fn load_cores(&self) -> f64 {
+        self.list().iter().map(|e| e.hosted.lock().load_cores()).sum()
+    }
+
+    /// Admission by cost: a simulation that would take `cores` (in place of `replacing`, its
+    /// own share before a change) fits when no worker is too small for it and the running
+    /// ones stay within the budget; else the answer says how much it needs and what is left.
+    fn admit(&self, cores: f64, replacing: f64) -> Result<(), RegistryError> {
+        if cores <= 0.0 {
+            return Ok(());
+        }
+        if cores > MAX_CORES_PER_SIMULATION {
+            return Err(RegistryError::Full(format!(
+                "this simulation alone needs an estimated {cores:.3} cores at its step rate and real-time factor, more \
+                 than one scheduler worker can give ({MAX_CORES_PER_SIMULATION}); lower rates.step_hz or \
+                 real_time_factor, or use the fast or lockstep clock"
+            )));
+        }
+        let used = self.load_cores() - replacing;
+        if used + cores > self.limits.max_load {
+            return Err(RegistryError::Full(format!(
+                "this simulation needs an estimated {cores:.3} cores; {used:.3} of the {:.2} cores of the load budget \
+                 (--max-load) are taken by running realtime simulations",
+                self.limits.max_load
+            )));
+        }
+        Ok(())
+    }
+
     fn enqueue(&self, entry: &Arc<Entry>) {
         if !entry.queued.swap(true, Ordering::AcqRel) {
             self.scheduler.schedule(entry.clone());
@@ -503,6 +567,13 @@ impl Registry {
                 Some("pause")
             }
             Control::Resume => {
+                if h.status == crate::hosted::Status::Paused {
+                    // Not counted while paused: admitted again on resume.
+                    let would = h.load_cores_at(h.real_time_factor);
+                    drop(h);
+                    self.admit(would, 0.0)?;
+                    h = entry.hosted.lock();
+                }
                 out.events.extend(h.resume(now));
                 Some("resume")
             }
@@ -512,6 +583,13 @@ impl Registry {
                 Some("reset")
             }
             Control::SetRealTimeFactor(rtf) => {
+                usm_core::scenario::check_real_time_factor("real_time_factor", rtf)?;
+                let (now_cores, new_cores) = (h.load_cores(), h.load_cores_at(rtf));
+                if new_cores > now_cores {
+                    drop(h);
+                    self.admit(new_cores, now_cores)?;
+                    h = entry.hosted.lock();
+                }
                 out.events.push(h.set_real_time_factor(rtf)?);
                 None
             }

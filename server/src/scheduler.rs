@@ -80,7 +80,9 @@ const CATCH_UP_BATCH: u32 = 10;
 const MAX_HELD: usize = 64;
 
 enum Msg {
-    Schedule(Arc<Entry>),
+    /// Queue a simulation, with its schedule generation when it was sent: two messages in
+    /// flight for one simulation (two quick rate changes) must not both be current.
+    Schedule(Arc<Entry>, u64),
     Stop,
 }
 
@@ -249,7 +251,8 @@ impl Scheduler {
 
     pub fn schedule(&self, entry: Arc<Entry>) {
         if let Some(w) = self.workers.get(entry.worker) {
-            let _ = w.tx.send(Msg::Schedule(entry));
+            let generation = entry.generation.load(Ordering::Acquire);
+            let _ = w.tx.send(Msg::Schedule(entry, generation));
         }
     }
 
@@ -397,7 +400,7 @@ fn run_worker(
                 hand_off(&mut held, out);
                 return;
             }
-            Some(Msg::Schedule(e)) => {
+            Some(Msg::Schedule(e, generation)) => {
                 load.fetch_add(1, Ordering::Relaxed);
                 let now = Instant::now();
                 {
@@ -409,7 +412,6 @@ fn run_worker(
                         h.start_rtf_window_at(now.checked_sub(period).unwrap_or(now));
                     }
                 }
-                let generation = e.generation.load(Ordering::Acquire);
                 push(heap, now, generation, e);
                 continue;
             }

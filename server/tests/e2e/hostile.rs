@@ -397,3 +397,52 @@ fn an_oversized_command_is_refused_with_its_size() {
     assert!(ev.message.contains("exceed the limit of 1048576 bytes"), "{}", ev.message);
     assert_eq!(server.sim(&id)["step"], 0);
 }
+
+/// The paper's robot scaled to `links` links, with a fast gait at `step_hz`.
+fn heavy_gait(links: usize, step_hz: u32) -> String {
+    let mut v: serde_json::Value = serde_json::from_str(&scenario_text("eel-gait.json")).unwrap();
+    v["links"]["count"] = json!(links);
+    v["rates"] = json!({"step_hz": step_hz, "publish_hz": 50});
+    v["control"]["gait"]["frequency_hz"] = json!(2.0);
+    v.to_string()
+}
+
+/// Issue 16: admission counted simulations, not their cost: a few 256-link, 2 kHz gait
+/// simulations made every other simulation late.
+#[test]
+fn heavy_simulations_are_refused_when_they_do_not_fit_and_the_others_stay_on_time() {
+    let server = Server::start("admit", &["--workers", "1", "--max-load", "0.5"]);
+    let light = server.create(&scenario_text("paper-case-1.json"));
+    let mut refused = None;
+    let mut admitted = 0;
+    for _ in 0..8 {
+        let (s, v) = server.request("POST", "/v1/sims", Some(&heavy_gait(256, 2000)));
+        match s {
+            201 => admitted += 1,
+            503 => {
+                refused = Some(v);
+                break;
+            }
+            _ => panic!("{s} {v}"),
+        }
+    }
+    let v = refused.expect("a heavy simulation that does not fit must be refused");
+    let detail = v["detail"].as_str().unwrap();
+    assert!(detail.contains("cores"), "{detail}");
+    assert!(admitted < 8, "{admitted} admitted");
+    // What was admitted fits: the light simulation stays on time.
+    let late0 = server.sim(&light)["late_steps"].as_u64().unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let late = server.sim(&light)["late_steps"].as_u64().unwrap() - late0;
+    assert!(late <= 4, "{late} late steps of the light simulation in 2 s");
+    // Fast and lockstep clocks take only what is left, so they are always admitted.
+    let fast = json!({"clock": "fast"});
+    let mut v: serde_json::Value = serde_json::from_str(&heavy_gait(256, 2000)).unwrap();
+    v["clock"] = fast["clock"].clone();
+    let (s, body) = server.request("POST", "/v1/sims", Some(&v.to_string()));
+    assert_eq!(s, 201, "{body}");
+    // A rate change that would not fit is refused the same way.
+    let (s, body) =
+        server.request("POST", &format!("/v1/sims/{light}/real_time_factor"), Some(r#"{"real_time_factor": 10000}"#));
+    assert_eq!(s, 503, "{body}");
+}
