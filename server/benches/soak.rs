@@ -148,7 +148,10 @@ fn main() {
     std::thread::sleep(Duration::from_secs(5));
     let (steps0, late0) = late(&http, &base);
     let (rss0, fds0) = proc_figures(pid);
-    println!("{:>6} {:>12} {:>10} {:>9} {:>5} {:>8} {:>8}", "t [s]", "base steps", "late", "late %", "fds", "RSS MB", "requests");
+    println!(
+        "{:>6} {:>12} {:>10} {:>9} {:>5} {:>8} {:>8}",
+        "t [s]", "base steps", "late", "late %", "fds", "RSS MB", "requests"
+    );
     let t0 = Instant::now();
     let mut next_report = Duration::from_secs(30);
     let mut churn: Vec<String> = Vec::new();
@@ -182,10 +185,31 @@ fn main() {
         for (what, method, path, body, headers, ok) in [
             ("absurd rate", "POST", "/v1/sims".to_owned(), absurd.as_str(), vec![], vec![422u16]),
             ("bad json", "POST", "/v1/sims".to_owned(), "{ nope", vec![], vec![400]),
-            ("text/plain", "POST", "/v1/sims".to_owned(), scenario.as_str(), vec![("content-type", "text/plain")], vec![415]),
-            ("foreign origin", "POST", "/v1/sims".to_owned(), scenario.as_str(), vec![("origin", "http://evil.example")], vec![403]),
+            (
+                "text/plain",
+                "POST",
+                "/v1/sims".to_owned(),
+                scenario.as_str(),
+                vec![("content-type", "text/plain")],
+                vec![415],
+            ),
+            (
+                "foreign origin",
+                "POST",
+                "/v1/sims".to_owned(),
+                scenario.as_str(),
+                vec![("origin", "http://evil.example")],
+                vec![403],
+            ),
             ("unknown id", "POST", "/v1/sims/soak-0/pause".to_owned(), "", vec![], vec![404]),
-            ("step running", "POST", format!("/v1/sims/{}/step?steps=1000000", base.first().unwrap()), "", vec![], vec![409]),
+            (
+                "step running",
+                "POST",
+                format!("/v1/sims/{}/step?steps=1000000", base.first().unwrap()),
+                "",
+                vec![],
+                vec![409],
+            ),
             ("rebinding", "GET", "/v1/sims".to_owned(), "", vec![("host", "evil.example")], vec![403]),
         ] {
             let (s, _) = http.send(method, &path, Some(body), &headers);
@@ -204,7 +228,8 @@ fn main() {
                 if let Some(name) = v["recording"].as_str() {
                     let (s, _) = http.send("GET", &format!("/v1/recordings/{name}"), None, &[]);
                     expect("download", s, &[200], &mut unexpected);
-                    let (s, r) = http.json("POST", "/v1/replays", Some(&format!("{{\"recording\": \"{name}\", \"rate\": 4}}")));
+                    let (s, r) =
+                        http.json("POST", "/v1/replays", Some(&format!("{{\"recording\": \"{name}\", \"rate\": 4}}")));
                     expect("replay", s, &[201], &mut unexpected);
                     if let Some(rid) = r["id"].as_str() {
                         let (s, _) = http.json("DELETE", &format!("/v1/replays/{rid}"), None);

@@ -15,6 +15,9 @@ use usm_proto::{check_values, decode, CommandError, Message};
 use crate::record::{log_time_ns, wall_ns, Recording, Topic};
 use crate::rtf::RtfMeter;
 
+/// Steps per measurement window of a simulation's step cost.
+pub const COST_WINDOW: usize = 32;
+
 /// The largest command payload accepted [bytes]: a 4096-link robot's command is under 80 KB.
 pub const MAX_COMMAND_BYTES: usize = 1 << 20;
 
@@ -144,9 +147,11 @@ pub struct Hosted {
     /// Steps a step request asked for and the scheduler has not taken yet: it takes them
     /// one per turn between the other simulations' steps, never all at once under this lock.
     steps_pending: u64,
-    /// Estimated wall time of one step [s] (measured when the simulation was admitted), for
-    /// the server's load budget.
+    /// Estimated wall time of one step [s], for the server's load budget: a probe when the
+    /// simulation was admitted, then what its worker measures (see [`Hosted::note_step_cost`]).
     pub step_cost_s: f64,
+    /// The step times of the current measurement window [s].
+    cost_window: Vec<f64>,
     /// Test failpoint (`USMD_FAILPOINTS`): the step from this step number on panics, as a bug
     /// in the step would, so that the tests can show that a panic faults only its simulation.
     pub panic_at_step: Option<u64>,
@@ -222,6 +227,7 @@ impl Hosted {
             steps_taken: 0,
             steps_pending: 0,
             step_cost_s: 0.0,
+            cost_window: Vec::new(),
             panic_at_step: None,
             recording: None,
             recording_lost_before: 0,
@@ -346,6 +352,23 @@ impl Hosted {
             return 0.0;
         }
         self.step_cost_s * f64::from(self.sim.step_hz()) * real_time_factor
+    }
+
+    /// Note the wall time one step took. Every [`COST_WINDOW`] steps the estimate becomes the
+    /// window's mean with each sample clipped at three times the window's fastest: a step
+    /// preempted by another thread (or the VM) says nothing about what the step costs.
+    pub fn note_step_cost(&mut self, seconds: f64) {
+        if !seconds.is_finite() || seconds < 0.0 {
+            return;
+        }
+        self.cost_window.push(seconds);
+        if self.cost_window.len() >= COST_WINDOW {
+            let fastest = self.cost_window.iter().copied().fold(f64::INFINITY, f64::min);
+            let clip = 3.0 * fastest;
+            let sum: f64 = self.cost_window.iter().map(|s| s.min(clip)).sum();
+            self.step_cost_s = sum / self.cost_window.len() as f64;
+            self.cost_window.clear();
+        }
     }
 
     /// Steps of a step request not taken yet.
@@ -895,6 +918,21 @@ mod tests {
         h.step_pending(Instant::now());
         assert!(h.step_pending(Instant::now()).state.is_some());
         assert_eq!(h.sim().state().step, 5);
+    }
+
+    #[test]
+    fn the_step_cost_ignores_preempted_steps() {
+        let mut h = hosted("server", "realtime");
+        h.step_cost_s = 1.0; // the probe's guess
+        for k in 0..COST_WINDOW {
+            // 10 us steps, one of them preempted for 5 ms.
+            h.note_step_cost(if k == 7 { 5e-3 } else { 10e-6 });
+        }
+        assert!((h.step_cost_s - 10.625e-6).abs() < 1e-9, "{}", h.step_cost_s);
+        assert!((h.load_cores() - 10.625e-4).abs() < 1e-9);
+        h.pause();
+        assert_eq!(h.load_cores(), 0.0);
+        h.note_step_cost(f64::NAN);
     }
 
     #[test]

@@ -254,9 +254,10 @@ pub fn recording_file(path: &std::path::Path, name: &str) -> Result<std::fs::Met
 
 /// The most one simulation may take [cores]: one worker thread, with room for its bursts.
 const MAX_CORES_PER_SIMULATION: f64 = 0.9;
-/// Steps a new simulation takes on a copy to estimate its cost; the fastest of the second
-/// half counts (the first steps are dearer, preemption only makes a step slower).
-const PROBE_STEPS: usize = 40;
+/// Steps a new simulation takes on a copy to estimate its cost; the fastest of the last
+/// quarter counts (the first 0.6 s of the paper's runs cost several times their later steps;
+/// preemption only makes a step slower).
+const PROBE_STEPS: usize = 80;
 
 /// The wall time of one of the simulation's steps [s], measured on a copy of it.
 fn probe_step_cost(h: &Hosted) -> f64 {
@@ -270,7 +271,7 @@ fn probe_step_cost(h: &Hosted) -> f64 {
         if sim.step().is_err() {
             break;
         }
-        if k >= PROBE_STEPS / 2 {
+        if k >= PROBE_STEPS * 3 / 4 {
             best = best.min(t.elapsed().as_secs_f64());
         }
     }

@@ -541,6 +541,7 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
     // A fast clock and step requests run as fast as the turns come round.
     let fast = requested || h.clock == ClockMode::Fast;
     let done = Instant::now();
+    h.note_step_cost(done.saturating_duration_since(start).as_secs_f64());
     let late = !fast && done > deadline + period;
     let next = if fast {
         done

@@ -753,3 +753,33 @@ fn mutated_recordings_never_panic_the_reader() {
     }
     assert!(read > 0 && refused > 0, "read {read}, refused {refused}");
 }
+
+/// kill -9 while recording under load (100 simulations, 5 of them recording): every file is
+/// readable up to at most a second before the kill, and `usmd recover` indexes it.
+#[test]
+fn kill_9_under_load_loses_at_most_a_second_of_each_recording() {
+    let dir = scratch("kill9load");
+    let mut server = Server::start("kill9", &["--record-dir", dir.to_str().unwrap()]);
+    for _ in 0..95 {
+        server.create(&scenario_text("paper-case-2.json"));
+    }
+    for _ in 0..5 {
+        server.create(&scenario_with("paper-case-1.json", json!({"record": true})));
+    }
+    std::thread::sleep(Duration::from_millis(2500));
+    let killed_at = usm_server::record::wall_ns();
+    server.child.kill().unwrap();
+    server.child.wait().unwrap();
+    let files: Vec<PathBuf> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 5, "{files:?}");
+    for path in files {
+        let rec = usm_server::session_file::RecordedSession::read(&path).unwrap();
+        let last = rec.messages.iter().map(|m| m.publish_time_ns).max().unwrap();
+        let lost_ms = (killed_at - last) / 1_000_000;
+        assert!(lost_ms < 1000, "{}: last readable message {lost_ms} ms before the kill", path.display());
+        let fixed = path.with_extension("fixed.mcap");
+        let (code, out, err) = usmd(&["recover", path.to_str().unwrap(), "-o", fixed.to_str().unwrap()]);
+        assert_eq!(code, 0, "{out}{err}");
+        assert_eq!(topics(&fixed).values().sum::<u64>() as usize, rec.messages.len());
+    }
+}
