@@ -98,6 +98,17 @@ fn late(http: &Http, base: &std::collections::BTreeSet<String>) -> (u64, u64) {
     out
 }
 
+/// Kills usmd when the bench ends in any way (a failed assertion included), so that no
+/// orphaned server loads the machine after it.
+struct KillOnDrop(std::process::Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 fn main() {
     let seconds = env_or("USM_SOAK_SECONDS", 1800);
     let sims = env_or("USM_SOAK_SIMS", 400);
@@ -106,8 +117,7 @@ fn main() {
     let record_dir = std::env::temp_dir().join(format!("usm-soak-{}", std::process::id()));
     std::fs::create_dir_all(&record_dir).unwrap();
     let http_port = free_port();
-    #[allow(clippy::zombie_processes)] // waited for at the end, after SIGTERM
-    let mut child = Command::new(env!("CARGO_BIN_EXE_usmd"))
+    let child = Command::new(env!("CARGO_BIN_EXE_usmd"))
         .args(["serve", "--http", &format!("127.0.0.1:{http_port}")])
         .args(["--zenoh-listen", &format!("tcp/127.0.0.1:{}", free_port()), "--server-id", "soak"])
         .arg("--record-dir")
@@ -116,8 +126,9 @@ fn main() {
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
-    let pid = child.id();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut child = KillOnDrop(child);
+    let pid = child.0.id();
+    let mut lines = BufReader::new(child.0.stdout.take().unwrap()).lines();
     let started = Instant::now();
     loop {
         assert!(started.elapsed() < Duration::from_secs(30), "usmd did not start");
@@ -277,13 +288,12 @@ fn main() {
     let _ = Command::new("kill").args(["-TERM", &pid.to_string()]).status();
     let t = Instant::now();
     while t.elapsed() < Duration::from_secs(20) {
-        if let Ok(Some(st)) = child.try_wait() {
+        if let Ok(Some(st)) = child.0.try_wait() {
             println!("soak: usmd exited {st} {:.2} s after SIGTERM", t.elapsed().as_secs_f64());
             break;
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    let _ = child.kill();
-    let _ = child.wait();
+    drop(child);
     let _ = std::fs::remove_dir_all(&record_dir);
 }
