@@ -59,9 +59,10 @@ pub struct ServeArgs {
     /// is closed (default 30).
     #[arg(long, env = "USMD_HTTP_IDLE_TIMEOUT")]
     pub http_idle_timeout: Option<f64>,
-    /// Budget of the running realtime simulations' step time [cores] (default 0.5 per worker;
-    /// publishing and Zenoh take about as much again): a simulation whose measured step cost
-    /// would take the total past it is refused (503) instead of making every simulation late.
+    /// Budget of the running realtime simulations' step time [cores] (default: none): a
+    /// simulation whose measured step cost would take the total past it is refused (503)
+    /// instead of making every simulation late. Set it from a measurement of this machine
+    /// (the estimates count a simulation's first, dearest steps too).
     #[arg(long, env = "USMD_MAX_LOAD")]
     pub max_load: Option<f64>,
     /// Most replays running at once (default 16).
@@ -177,7 +178,7 @@ impl Default for Limits {
             max_message_bytes: None,
             max_connections: 256,
             http_idle_s: 30.0,
-            max_load: 1.0,
+            max_load: f64::INFINITY,
             max_replays: 16,
             max_downloads: 8,
             max_recording_bytes: 4 << 30,
@@ -323,11 +324,7 @@ impl ServeConfig {
                 max_message_bytes: None,
                 max_connections: args.max_connections.or(file.max_connections).unwrap_or(d.max_connections).max(1),
                 http_idle_s: args.http_idle_timeout.or(file.http_idle_timeout).unwrap_or(d.http_idle_s),
-                max_load: args
-                    .max_load
-                    .or(file.max_load)
-                    .filter(|x| x.is_finite() && *x > 0.0)
-                    .unwrap_or(0.5 * workers as f64),
+                max_load: args.max_load.or(file.max_load).filter(|x| *x > 0.0).unwrap_or(d.max_load),
                 max_replays: args.max_replays.or(file.max_replays).unwrap_or(d.max_replays),
                 max_downloads: args.max_downloads.or(file.max_downloads).unwrap_or(d.max_downloads).max(1),
                 max_recording_bytes: args

@@ -16,8 +16,7 @@ fn example_config_parses() {
     assert!(!c.demo);
     assert_eq!(c.cpu_latency_us, None);
     assert!(c.zenoh().is_ok());
-    let defaults = usm_server::config::Limits { max_load: 0.5 * c.workers as f64, ..Default::default() };
-    assert_eq!(c.limits, defaults, "the example shows the defaults");
+    assert_eq!(c.limits, usm_server::config::Limits::default(), "the example shows the defaults");
     assert_eq!(c.allowed_hosts, ["127.0.0.1", "::1", "localhost"]);
 }
 
