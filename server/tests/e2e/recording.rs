@@ -30,6 +30,21 @@ fn usmd(args: &[&str]) -> (i32, String, String) {
     )
 }
 
+/// A batch run of paper case 1 for `seconds` of simulated time, recorded to `file`.
+fn record_paper_case(file: &Path, seconds: &str) {
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
+    let (code, out, err) = usmd(&[
+        "run",
+        scenario.to_str().unwrap(),
+        "--duration",
+        seconds,
+        "--quiet",
+        "--record",
+        file.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{out}{err}");
+}
+
 fn only_file(dir: &Path) -> PathBuf {
     let files: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
     assert_eq!(files.len(), 1, "{files:?}");
@@ -258,10 +273,7 @@ fn bad_files_and_names_get_clear_errors() {
     assert_eq!(code, 2);
     assert!(err.contains("/nonexistent/x.mcap") && err.contains("No such file"), "{err}");
     let good = dir.join("good.mcap");
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
-    let (code, out, err) =
-        usmd(&["run", scenario.to_str().unwrap(), "--duration", "1", "--quiet", "--record", good.to_str().unwrap()]);
-    assert_eq!(code, 0, "{out}{err}");
+    record_paper_case(&good, "1");
     let bytes = std::fs::read(&good).unwrap();
     let cut = dir.join("cut.mcap");
     std::fs::write(&cut, &bytes[..100]).unwrap();
@@ -322,10 +334,7 @@ fn bad_files_and_names_get_clear_errors() {
 fn absurd_replay_options_are_refused_and_a_loop_never_spins() {
     let dir = scratch("absurd");
     let file = dir.join("s.mcap");
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
-    let (code, out, err) =
-        usmd(&["run", scenario.to_str().unwrap(), "--duration", "1", "--quiet", "--record", file.to_str().unwrap()]);
-    assert_eq!(code, 0, "{out}{err}");
+    record_paper_case(&file, "1");
     let server = Server::start("absurdplay", &["--record-dir", dir.to_str().unwrap()]);
     for (body, field) in [
         (json!({"recording": "s.mcap", "rate": 1e-300}), "rate"),
@@ -393,10 +402,7 @@ fn absurd_replay_options_are_refused_and_a_loop_never_spins() {
 fn replays_republish_sessions_under_a_replay_id_with_live_like_control() {
     let dir = scratch("replay");
     let file = dir.join("session.mcap");
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
-    let (code, out, err) =
-        usmd(&["run", scenario.to_str().unwrap(), "--duration", "3", "--quiet", "--record", file.to_str().unwrap()]);
-    assert_eq!(code, 0, "{out}{err}");
+    record_paper_case(&file, "3");
     let server = Server::start("play", &["--record-dir", dir.to_str().unwrap()]);
     let z = client(&[&server.zenoh]);
 
@@ -629,10 +635,7 @@ fn failed_creates_leave_no_file_and_links_and_paths_stay_inside() {
 fn downloads_and_replays_are_bounded_and_a_slow_client_does_not_hold_shutdown() {
     let dir = scratch("bounded");
     let file = dir.join("big.mcap");
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
-    let (code, out, err) =
-        usmd(&["run", scenario.to_str().unwrap(), "--duration", "60", "--quiet", "--record", file.to_str().unwrap()]);
-    assert_eq!(code, 0, "{out}{err}");
+    record_paper_case(&file, "60");
     // A large file to download (120 MB, more than the sockets of loopback can buffer): any
     // MCAP file in the record directory is served.
     let huge = dir.join("huge.mcap");
@@ -718,10 +721,7 @@ fn mutated_recordings_never_panic_the_reader() {
     use rand::{Rng, SeedableRng};
     let dir = scratch("mutated");
     let good = dir.join("good.mcap");
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/paper-case-1.json");
-    let (code, out, err) =
-        usmd(&["run", scenario.to_str().unwrap(), "--duration", "1", "--quiet", "--record", good.to_str().unwrap()]);
-    assert_eq!(code, 0, "{out}{err}");
+    record_paper_case(&good, "1");
     let bytes = std::fs::read(&good).unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(16);
     let path = dir.join("m.mcap");
