@@ -118,26 +118,22 @@ impl Entry {
 
     /// Answer the waiters of the step request in progress (after the outputs queued so far);
     /// call it with `hosted` locked.
-    pub fn answer_steps(&self, result: &Result<v1::SimInfo, String>) {
+    /// Returns whether anyone was waiting (an answer is then queued).
+    pub fn answer_steps(&self, result: &Result<v1::SimInfo, String>) -> bool {
         let waiters = std::mem::take(&mut self.step_waiters.lock().0);
         if waiters.is_empty() {
-            return;
+            return false;
         }
         let mut outbox = self.outbox.lock();
         for w in waiters {
             outbox.answers.push((w, result.clone()));
         }
+        true
     }
 
     /// What the step request in progress ended with, for [`Entry::answer_steps`]: the info.
     pub fn info_of(&self, h: &Hosted) -> v1::SimInfo {
         h.info(&self.server_id)
-    }
-
-    /// Whether anything is queued for publication (outputs or answers).
-    pub fn has_output(&self) -> bool {
-        let o = self.outbox.lock();
-        !o.outputs.is_empty() || !o.answers.is_empty()
     }
 
     /// Publish everything queued, in order.
@@ -513,6 +509,10 @@ impl Registry {
                  than one scheduler worker can give ({MAX_CORES_PER_SIMULATION}); lower rates.step_hz or \
                  real_time_factor, or use the fast or lockstep clock"
             )));
+        }
+        if !self.limits.max_load.is_finite() {
+            // No budget (the default): no need to sum every simulation's share.
+            return Ok(());
         }
         let used = self.load_cores() - replacing;
         if used + cores > self.limits.max_load {

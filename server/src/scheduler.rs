@@ -561,14 +561,13 @@ fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
     if !keep {
         entry.queued.store(false, Ordering::Release);
     }
-    let produced = !out.is_empty();
+    let mut produced = !out.is_empty();
     entry.enqueue(out);
     if requested && h.steps_pending() == 0 {
         // The request's last step (or a fault ended it): answered after its state.
         let info = entry.info_of(&h);
-        entry.answer_steps(&Ok(info));
+        produced |= entry.answer_steps(&Ok(info));
     }
-    let produced = produced || entry.has_output();
     drop(h);
     Ticked { next: keep.then_some(next), produced, started: start, done, late }
 }
