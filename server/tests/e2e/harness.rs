@@ -61,7 +61,8 @@ impl Server {
                 server_id,
             ])
             .args(extra)
-            .env("RUST_LOG", "warn")
+            // `USM_TEST_USMD_LOG` (a RUST_LOG filter) to see more of usmd when a test fails.
+            .env("RUST_LOG", std::env::var("USM_TEST_USMD_LOG").unwrap_or_else(|_| "warn".to_owned()))
             .env_remove("ZENOH_RUNTIME")
             .envs(env.iter().copied())
             .stdout(Stdio::piped())

@@ -573,10 +573,15 @@ fn metrics_report_every_simulation_and_the_workers() {
 fn a_lowlatency_subscriber_that_stops_reading_loses_states_and_stalls_nothing() {
     let server = Server::start("stop", &["--zenoh-config", &lowlatency_config(), "--workers", "1"]);
     let ids: Vec<String> = (0..20)
-        .map(|_| server.create(&scenario_with("paper-case-1.json", json!({"rates": {"publish_hz": 100}}))))
+        .map(|_| {
+            server.create(&scenario_with("paper-case-1.json", json!({"rates": {"step_hz": 500, "publish_hz": 500}})))
+        })
         .collect();
-    // A small receive buffer, so that the socket fills within a second, not after megabytes.
-    let stopped = lowlatency_client(&[&server.zenoh], Some(4096));
+    // 10,000 states a second and a small receive buffer, so that the socket fills within a
+    // second. Not smaller than a loopback segment (64 KiB): below that, Linux advertises a
+    // closed window until the sender's zero-window probe, whose backoff grows while the reader
+    // is stopped, and the reader waits seconds for data after it reads again.
+    let stopped = lowlatency_client(&[&server.zenoh], Some(131_072));
     // Its callback blocks (Zenoh's reading thread with it) while the gate is shut.
     let gate = std::sync::Arc::new((std::sync::Mutex::new(true), std::sync::Condvar::new()));
     let g = gate.clone();
@@ -618,8 +623,8 @@ fn a_lowlatency_subscriber_that_stops_reading_loses_states_and_stalls_nothing() 
         }
     }
     let after = step(&ids[0]);
-    assert!(after >= before + 150, "the simulation stalled: step {before} -> {after} in 2 s");
-    assert!(got >= 150, "the reading subscriber got {got} states in 2 s (100 Hz)");
+    assert!(after >= before + 750, "the simulation stalled: step {before} -> {after} in 2 s");
+    assert!(got >= 750, "the reading subscriber got {got} states in 2 s (500 Hz)");
     let m = parse_metrics(&server.get_text("/metrics").1);
     assert!(m["usm_worker_stuck_seconds{worker=\"0\"}"] < 0.5, "the worker is stuck");
 
@@ -630,7 +635,7 @@ fn a_lowlatency_subscriber_that_stops_reading_loses_states_and_stalls_nothing() 
     // where states to it were dropped.
     let mut steps = Vec::new();
     let deadline = Instant::now() + Duration::from_secs(20);
-    while steps.last().is_none_or(|&s| s < after + 100) {
+    while steps.last().is_none_or(|&s| s < after + 500) {
         assert!(Instant::now() < deadline, "no new states after reading again: {:?}", steps.last());
         if let Ok(s) = seen.recv_timeout(Duration::from_millis(100)) {
             steps.push(s);
