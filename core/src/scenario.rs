@@ -13,18 +13,25 @@ use std::fmt;
 pub const MAX_LINKS: usize = 4096;
 /// The largest number of effectors a scenario may describe.
 pub const MAX_EFFECTORS: usize = 4096;
+/// The longest scenario name [characters]; a name has no control characters (it is logged
+/// and shown as it is).
+pub const MAX_NAME_CHARS: usize = 256;
 /// The fastest simulation tick a scenario may ask for.
 pub const MAX_STEP_HZ: u32 = 100_000;
 
 /// A whole scenario file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Scenario {
     #[serde(default = "default_name")]
+    #[cfg_attr(feature = "schema", schema(min_length = 1, max_length = 256, pattern = r"^[^\u0000-\u001f\u007f]*$"))]
     pub name: String,
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::links))]
     pub links: LinksSpec,
     pub fluid: FluidSpec,
     #[serde(default)]
+    #[cfg_attr(feature = "schema", schema(max_items = 4096))]
     pub effectors: Vec<EffectorSpec>,
     pub initial: InitialSpec,
     #[serde(default)]
@@ -33,6 +40,7 @@ pub struct Scenario {
     pub rates: RatesSpec,
     /// Seconds of simulated time for a batch run.
     #[serde(default = "default_duration")]
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0, maximum = 3.2e8))]
     pub duration: f64,
     /// Who computes the commands when hosted by `usmd serve` (default `server`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -42,10 +50,12 @@ pub struct Scenario {
     pub clock: Option<ClockMode>,
     /// Target real-time factor of the `realtime` clock (default 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(minimum = 0.001, maximum = 10000.0))]
     pub real_time_factor: Option<f64>,
     /// Seconds without a client command after which `wrench` and `direct` simulations
     /// hold safe commands (default 0.5).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(minimum = 0.001, maximum = 86400.0))]
     pub watchdog_timeout: Option<f64>,
     /// Record the hosted session to MCAP from its creation (default false); the server
     /// chooses the file (its record directory, named by simulation id and UTC time).
@@ -55,6 +65,7 @@ pub struct Scenario {
 
 /// Who computes a hosted simulation's commands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum RunMode {
     /// The whole stack of `control` runs server-side.
@@ -68,6 +79,7 @@ pub enum RunMode {
 
 /// How a hosted simulation advances.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum ClockMode {
     /// Paced against the wall clock at `real_time_factor`.
@@ -130,50 +142,69 @@ pub enum LinksSpec {
 
 /// `{"count", "length", "mass", "semi_axes"}`: n identical links.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct UniformLinks {
+    #[cfg_attr(feature = "schema", schema(minimum = 2, maximum = 4096))]
+    #[serde(deserialize_with = "whole::usize")]
     pub count: usize,
     /// Full link length 2 l_i [m].
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub length: f64,
     /// [kg]
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub mass: f64,
     /// Semi-axes [a, b] of the elliptic section [m].
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::positive_pair))]
     pub semi_axes: [f64; 2],
 }
 
 /// One link of the per-link form.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct LinkSpec {
     /// Full link length 2 l_i [m].
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub length: f64,
     /// [kg]
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub mass: f64,
     /// Semi-axes [a, b] of the elliptic section [m].
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::positive_pair))]
     pub semi_axes: [f64; 2],
     /// Moment of inertia about the link centre [kg m^2]; default m l^2 / 3.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub inertia: Option<f64>,
     /// Overrides of the computed hydrodynamic coefficients of this link.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(inline))]
     pub hydro: Option<HydroOverride>,
 }
 
 /// Per-link hydrodynamic coefficients that replace the computed ones; absent = computed.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct HydroOverride {
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub ct: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub cn: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub mu: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub lambda1: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub lambda2: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub lambda3: Option<f64>,
 }
 
@@ -199,55 +230,73 @@ impl<'de> Deserialize<'de> for LinksSpec {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct FluidSpec {
     /// rho [kg/m^3]
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub density: f64,
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub cf: f64,
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub cd: f64,
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub ca: f64,
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub cm: f64,
     /// Constant ocean current [V_x, V_y] in the global frame [m/s].
     #[serde(default)]
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::pair))]
     pub current: [f64; 2],
     /// [c_t_lin, c_n_lin] for the linear drag of eq. (9), the same for every link.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::optional_non_negative_pair))]
     pub linear_drag: Option<[f64; 2]>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct EffectorSpec {
     /// Link number 1..n (1 = tail).
+    #[cfg_attr(feature = "schema", schema(minimum = 1, maximum = 4096))]
+    #[serde(deserialize_with = "whole::usize")]
     pub link: usize,
     /// Force direction in the link frame [rad]; 0 = along the link x axis.
     pub angle: f64,
     /// Symmetric saturation [N] applied after the allocation.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub max_force: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct InitialSpec {
     /// p_CM(0) [m].
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::pair))]
     pub position: [f64; 2],
     /// All link angles equal to this [rad] (a straight body).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub heading: Option<f64>,
     /// psi_1..psi_n [rad], instead of `heading`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(max_items = 4096))]
     pub link_angles: Option<Vec<f64>>,
     /// CM velocity [m/s].
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::optional_pair))]
     pub velocity: Option<[f64; 2]>,
     /// psi_dot_1..psi_dot_n [rad/s].
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(max_items = 4096))]
     pub link_rates: Option<Vec<f64>>,
 }
 
 /// The server-side control stack; every part optional.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct ControlSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -263,61 +312,78 @@ pub struct ControlSpec {
     pub joint_servo: Option<ServoSpec>,
     /// Constant scalar effector forces f_1..f_r [N] (open loop).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(max_items = 4096))]
     pub effector_forces: Option<Vec<f64>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gait: Option<GaitSpec>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct GuidanceSpec {
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::path))]
     pub path: PathSpec,
     /// Delta of eq. (29) [m].
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub lookahead: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields, rename_all = "snake_case")]
 pub enum PathSpec {
     Line(LineSpec),
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct LineSpec {
     /// A point of the line [m].
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::pair))]
     pub through: [f64; 2],
     /// Path direction gamma [rad].
     pub angle: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct CmPdSpec {
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub kp: f64,
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub kd: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct AllocationSpec {
     /// Diagonal of W in eq. (31); default all ones.
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "schema", schema(schema_with = schema::optional_positive_vector))]
     pub weights: Option<Vec<f64>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct ServoSpec {
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub kp: f64,
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub kd: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct GaitSpec {
     /// alpha [rad]
     pub amplitude: f64,
+    #[cfg_attr(feature = "schema", schema(minimum = 0.0))]
     pub frequency_hz: f64,
     /// delta [rad]
     pub phase_offset: f64,
@@ -327,13 +393,16 @@ pub struct GaitSpec {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct RatesSpec {
     /// The fixed simulation and control tick [Hz].
-    #[serde(default = "default_step_hz")]
+    #[serde(default = "default_step_hz", deserialize_with = "whole::u32")]
+    #[cfg_attr(feature = "schema", schema(minimum = 1, maximum = 100000))]
     pub step_hz: u32,
     /// State publication rate [Hz].
     #[serde(default = "default_publish_hz")]
+    #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0))]
     pub publish_hz: f64,
 }
 
@@ -380,6 +449,9 @@ impl ScenarioError {
 impl Scenario {
     /// Parse and validate a scenario from JSON text.
     pub fn from_json(text: &str) -> Result<Self, ScenarioError> {
+        if let Ok(value) = serde_json::from_str::<serde_json::Value>(text) {
+            objects_only(&value)?;
+        }
         let de = &mut serde_json::Deserializer::from_str(text);
         let scenario: Scenario = serde_path_to_error::deserialize(de).map_err(|err| {
             let path = err.path().to_string();
@@ -409,6 +481,13 @@ impl Scenario {
 
     /// Check every value; the first problem found is returned.
     pub fn validate(&self) -> Result<(), ScenarioError> {
+        let chars = self.name.chars().count();
+        if chars == 0 || chars > MAX_NAME_CHARS {
+            return Err(ScenarioError::invalid("name", format!("{chars} characters: a name has 1..={MAX_NAME_CHARS}")));
+        }
+        if self.name.chars().any(char::is_control) {
+            return Err(ScenarioError::invalid("name", "control characters are not allowed in a name"));
+        }
         let n = self.validate_links()?;
         self.validate_fluid()?;
         let r = self.effectors.len();
@@ -656,6 +735,46 @@ impl Scenario {
     }
 }
 
+/// serde reads a struct from a JSON array too (its fields in order): `"control": [null]`
+/// would be a control block. The format has objects there, so an array is refused, naming
+/// the field.
+fn objects_only(root: &serde_json::Value) -> Result<(), ScenarioError> {
+    use serde_json::Value;
+    fn not_array(v: Option<&Value>, field: &str) -> Result<(), ScenarioError> {
+        match v {
+            Some(Value::Array(_)) => Err(ScenarioError::Parse {
+                field: field.to_owned(),
+                reason: "an object is expected here, not an array".to_owned(),
+            }),
+            _ => Ok(()),
+        }
+    }
+    not_array(Some(root), "(document)")?;
+    for key in ["fluid", "initial", "control", "rates"] {
+        not_array(root.get(key), key)?;
+    }
+    if let Some(Value::Array(links)) = root.get("links") {
+        for (i, l) in links.iter().enumerate() {
+            not_array(Some(l), &format!("links[{i}]"))?;
+            not_array(l.get("hydro"), &format!("links[{i}].hydro"))?;
+        }
+    }
+    if let Some(Value::Array(effectors)) = root.get("effectors") {
+        for (i, e) in effectors.iter().enumerate() {
+            not_array(Some(e), &format!("effectors[{i}]"))?;
+        }
+    }
+    if let Some(control) = root.get("control") {
+        for key in ["guidance", "cm_pd", "allocation", "joint_servo", "gait"] {
+            not_array(control.get(key), &format!("control.{key}"))?;
+        }
+        let path = control.get("guidance").and_then(|g| g.get("path"));
+        not_array(path, "control.guidance.path")?;
+        not_array(path.and_then(|p| p.get("line")), "control.guidance.path.line")?;
+    }
+    Ok(())
+}
+
 fn finite(field: &str, x: f64) -> Result<(), ScenarioError> {
     if x.is_finite() {
         Ok(())
@@ -693,4 +812,132 @@ fn vector(field: &str, v: &[f64], len: usize, what: &str) -> Result<(), Scenario
         finite(&format!("{field}[{i}]"), *x)?;
     }
     Ok(())
+}
+
+/// Counts and indices as JSON numbers: a whole number, written `3` or `3.0` (JSON does not
+/// tell them apart, nor does JSON Schema's `integer`), within the type's range.
+pub mod whole {
+    use serde::de::{self, Deserializer, Visitor};
+    use std::fmt;
+
+    struct Whole(u64);
+
+    impl<'de> Visitor<'de> for Whole {
+        type Value = u64;
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            write!(f, "a whole number from 0 to {}", self.0)
+        }
+        fn visit_u64<E: de::Error>(self, v: u64) -> Result<u64, E> {
+            if v <= self.0 {
+                Ok(v)
+            } else {
+                Err(E::invalid_value(de::Unexpected::Unsigned(v), &self))
+            }
+        }
+        fn visit_i64<E: de::Error>(self, v: i64) -> Result<u64, E> {
+            u64::try_from(v)
+                .map_err(|_| E::invalid_value(de::Unexpected::Signed(v), &self))
+                .and_then(|v| self.visit_u64(v))
+        }
+        fn visit_f64<E: de::Error>(self, v: f64) -> Result<u64, E> {
+            // Below 2^53 every whole f64 is exact, and the cast cannot saturate.
+            if v.fract() == 0.0 && (0.0..=9_007_199_254_740_992.0).contains(&v) {
+                self.visit_u64(v as u64)
+            } else {
+                Err(E::invalid_value(de::Unexpected::Float(v), &self))
+            }
+        }
+    }
+
+    pub fn u64<'de, D: Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
+        d.deserialize_any(Whole(u64::MAX))
+    }
+    pub fn u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+        let v = d.deserialize_any(Whole(u64::from(u32::MAX)))?;
+        // Within u32 by the visitor's bound.
+        Ok(u32::try_from(v).unwrap_or(u32::MAX))
+    }
+    pub fn usize<'de, D: Deserializer<'de>>(d: D) -> Result<usize, D::Error> {
+        let max = u64::try_from(usize::MAX).unwrap_or(u64::MAX);
+        let v = d.deserialize_any(Whole(max))?;
+        Ok(usize::try_from(v).unwrap_or(usize::MAX))
+    }
+    /// An optional one (`null` or absent: `None`).
+    pub fn option_u32<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u32>, D::Error> {
+        struct Opt;
+        impl<'de> Visitor<'de> for Opt {
+            type Value = Option<u32>;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("a whole number or null")
+            }
+            fn visit_none<E: de::Error>(self) -> Result<Self::Value, E> {
+                Ok(None)
+            }
+            fn visit_unit<E: de::Error>(self) -> Result<Self::Value, E> {
+                Ok(None)
+            }
+            fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+                u32(d).map(Some)
+            }
+        }
+        d.deserialize_option(Opt)
+    }
+}
+
+/// The JSON Schema of the fields whose rules the derive cannot say (fixed pairs, item
+/// bounds, the two forms of `links`). Its bounds are the ones [`Scenario::validate`] checks,
+/// field by field (a test compares them); rules across fields (a vector per link, an effector
+/// on an existing link, `heading` or `link_angles`) are beyond JSON Schema and left to it.
+#[cfg(feature = "schema")]
+mod schema {
+    use utoipa::openapi::schema::{AdditionalProperties, ArrayBuilder, ObjectBuilder, OneOfBuilder, Schema, Type};
+    use utoipa::openapi::RefOr;
+    use utoipa::PartialSchema as _;
+
+    fn number(min: Option<f64>, exclusive_min: Option<f64>) -> ObjectBuilder {
+        ObjectBuilder::new().schema_type(Type::Number).minimum(min).exclusive_minimum(exclusive_min)
+    }
+
+    fn fixed_pair(item: ObjectBuilder) -> Schema {
+        ArrayBuilder::new().items(item).min_items(Some(2)).max_items(Some(2)).into()
+    }
+
+    fn or_null(s: Schema) -> Schema {
+        OneOfBuilder::new().item(s).item(ObjectBuilder::new().schema_type(Type::Null)).into()
+    }
+
+    pub fn pair() -> Schema {
+        fixed_pair(number(None, None))
+    }
+    pub fn optional_pair() -> Schema {
+        or_null(pair())
+    }
+    pub fn positive_pair() -> Schema {
+        fixed_pair(number(None, Some(0.0)))
+    }
+    pub fn optional_non_negative_pair() -> Schema {
+        or_null(fixed_pair(number(Some(0.0), None)))
+    }
+    pub fn optional_positive_vector() -> Schema {
+        or_null(ArrayBuilder::new().items(number(None, Some(0.0))).max_items(Some(super::MAX_EFFECTORS)).into())
+    }
+    /// An externally tagged enum: exactly one key (the derive allows others beside it).
+    pub fn path() -> Schema {
+        ObjectBuilder::new()
+            .property("line", super::LineSpec::schema())
+            .required("line")
+            .additional_properties(Some(AdditionalProperties::FreeForm(false)))
+            .description(Some("the path to follow: `{\"line\": {through, angle}}`"))
+            .into()
+    }
+    pub fn links() -> Schema {
+        let per_link: RefOr<Schema> = super::LinkSpec::schema();
+        OneOfBuilder::new()
+            .item(super::UniformLinks::schema())
+            .item(ArrayBuilder::new().items(per_link).min_items(Some(2)).max_items(Some(super::MAX_LINKS)))
+            .description(Some(
+                "`{count, length, mass, semi_axes}` for identical links, or one object per link (tail first)",
+            ))
+            .into()
+    }
 }

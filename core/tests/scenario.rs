@@ -308,3 +308,51 @@ fn mutated_scenarios_never_panic() {
     }
     assert!(ok > 50, "only {ok} mutated scenarios were valid: the mutations are too coarse to test stepping");
 }
+
+/// Issue 16 (found by Schemathesis): JSON Schema's `integer` includes `16.0`, which serde
+/// refused for counts; and serde read a struct from an array of its fields in order, so
+/// `"control": [null]` was a control block.
+#[test]
+fn counts_are_whole_numbers_in_either_spelling_and_blocks_are_objects() {
+    let mut v = case1();
+    v["links"]["count"] = json!(16.0);
+    v["rates"]["step_hz"] = json!(100.0);
+    v["effectors"][0]["link"] = json!(1.0);
+    let s = Scenario::from_json(&v.to_string()).unwrap();
+    assert_eq!((s.link_count(), s.rates.step_hz, s.effectors[0].link), (16, 100, 1));
+    for (count, why) in [(json!(16.5), "whole number"), (json!(-3), "whole number"), (json!(1e300), "whole number")] {
+        let mut v = case1();
+        v["links"]["count"] = count;
+        expect(v, "links.count", why);
+    }
+    let mut v = case1();
+    v["rates"]["step_hz"] = json!(5e9);
+    expect(v, "rates.step_hz", "whole number");
+    for (field, pointer) in [
+        ("control", "/control"),
+        ("fluid", "/fluid"),
+        ("rates", "/rates"),
+        ("effectors[1]", "/effectors/1"),
+        ("control.guidance", "/control/guidance"),
+    ] {
+        let mut v = case1();
+        *v.pointer_mut(pointer).unwrap() = json!([null, null]);
+        expect(v, field, "an object is expected");
+    }
+    expect(json!([1, 2]), "(document)", "an object is expected");
+}
+
+#[test]
+fn a_name_is_short_printable_text() {
+    for (name, why) in [("", "1..=256"), ("a\nb", "control characters"), ("\u{7}", "control characters")] {
+        let mut v = case1();
+        v["name"] = json!(name);
+        expect(v, "name", why);
+    }
+    let mut v = case1();
+    v["name"] = json!("x".repeat(257));
+    expect(v, "name", "257 characters");
+    let mut v = case1();
+    v["name"] = json!("é".repeat(256));
+    Scenario::from_json(&v.to_string()).unwrap();
+}

@@ -91,6 +91,9 @@ impl From<RegistryError> for Problem {
             }
             RegistryError::Conflict(_) => Problem::new(StatusCode::CONFLICT, e.to_string()),
             RegistryError::Forbidden(_) => Problem::new(StatusCode::FORBIDDEN, e.to_string()),
+            RegistryError::TooHeavy(field, _) => {
+                Problem::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string()).field(field)
+            }
             RegistryError::Full(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
             RegistryError::Bus(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
             // The disk or the recorder failed: the server's problem, not the request's.
@@ -222,18 +225,40 @@ pub struct SimList {
 #[serde(deny_unknown_fields)]
 pub struct StepRequest {
     /// Steps to take (default 1).
+    #[schema(minimum = 1, maximum = 1_000_000)]
+    #[serde(default, deserialize_with = "usm_core::scenario::whole::option_u32")]
     pub steps: Option<u32>,
 }
 
 #[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RateRequest {
+    #[schema(minimum = 0.001, maximum = 10000.0)]
     pub real_time_factor: f64,
 }
 
+/// The query of a step request, read by hand so that a bad one gets problem details.
 #[derive(Debug, Deserialize)]
 pub struct StepQuery {
-    pub steps: Option<u32>,
+    pub steps: Option<String>,
+}
+
+impl StepQuery {
+    /// `steps` as a whole number (`3` or `3.0`), or why not.
+    fn steps(&self) -> Result<Option<u32>, Response> {
+        let Some(text) = &self.steps else { return Ok(None) };
+        let bad = || {
+            Problem::new(StatusCode::BAD_REQUEST, format!("steps={text:?}: a whole number is expected"))
+                .field("steps")
+                .into_response()
+        };
+        let x: f64 = text.trim().parse().map_err(|_| bad())?;
+        if x.fract() != 0.0 || !(0.0..=f64::from(u32::MAX)).contains(&x) {
+            return Err(bad());
+        }
+        // Whole and within u32 (checked above): the cast is exact.
+        Ok(Some(x as u32))
+    }
 }
 
 #[derive(OpenApi)]
@@ -249,6 +274,7 @@ pub struct StepQuery {
         reset_sim,
         step_sim,
         set_rate,
+        put_rate,
         healthz,
         list_recordings,
         get_recording,
@@ -268,6 +294,7 @@ pub struct StepQuery {
         RateRequest,
         RecordingView,
         RecordingList,
+        RecordingStarted,
         ReplayRequest,
         ReplayView
     ))
@@ -284,7 +311,7 @@ pub fn router(state: ApiState) -> Router {
         .route("/v1/sims/{id}/resume", post(resume_sim))
         .route("/v1/sims/{id}/reset", post(reset_sim))
         .route("/v1/sims/{id}/step", post(step_sim))
-        .route("/v1/sims/{id}/real_time_factor", post(set_rate).put(set_rate))
+        .route("/v1/sims/{id}/real_time_factor", post(set_rate).put(put_rate))
         .route("/v1/sims/{id}/recording/start", post(start_recording))
         .route("/v1/sims/{id}/recording/stop", post(stop_recording))
         .route("/v1/recordings", get(list_recordings))
@@ -428,13 +455,23 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
+/// A request body that is a JSON object (or `null` where `T` is optional): serde would also
+/// read a struct from an array of its fields in order, which no client means.
+fn json_object<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, serde_json::Error> {
+    let value: serde_json::Value = serde_json::from_slice(bytes)?;
+    if value.is_array() {
+        return Err(serde::de::Error::custom("an object is expected, not an array"));
+    }
+    serde_json::from_value(value)
+}
+
 async fn read_body(body: Body, limit: usize) -> Result<Bytes, Response> {
     axum::body::to_bytes(body, limit).await.map_err(|_| too_large(limit))
 }
 
 /// Create a simulation from a scenario file (`docs/scenario.md`), sent as it is.
-#[utoipa::path(post, path = "/v1/sims", request_body(content = Object, description = "a scenario (docs/scenario.md)"),
-    responses((status = 201, body = SimView), (status = 400, body = Problem), (status = 422, body = Problem), (status = 413, body = Problem), (status = 429, body = Problem)))]
+#[utoipa::path(post, path = "/v1/sims", request_body(content = usm_core::Scenario, description = "a scenario (docs/scenario.md); rules across fields (one value per link, effectors on existing links, `heading` or `link_angles`) are checked by the server: 422 naming the field"),
+    responses((status = 201, body = SimView, headers(("Location" = String, description = "the new simulation"))), (status = 422, description = "a value out of its range or inconsistent with another, or a simulation too heavy for one scheduler worker"), (status = 429, description = "the server's limit of simulations is reached"), (status = 503, description = "the load budget (--max-load) is full, or Zenoh failed")))]
 async fn create_sim(State(st): State<ApiState>, body: Body) -> Response {
     // The content type was checked by `guard` (JSON only).
     let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
@@ -467,7 +504,7 @@ async fn list_sims(State(st): State<ApiState>) -> Json<SimList> {
     Json(SimList { server_id: reg.server_id.clone(), sims })
 }
 
-#[utoipa::path(get, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
+#[utoipa::path(get, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, description = "no such simulation")))]
 async fn get_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     match st.registry.get(&id) {
         Some(e) => Json(view(e.hosted.lock().summary(&st.registry.server_id))).into_response(),
@@ -475,7 +512,7 @@ async fn get_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response
     }
 }
 
-#[utoipa::path(delete, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 204), (status = 404, body = Problem)))]
+#[utoipa::path(delete, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 204, description = "deleted (its recording closed)"), (status = 404, description = "no such simulation")))]
 async fn delete_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     // Closing a recording waits for the recorder (bounded): off the async workers.
     let reg = st.registry.clone();
@@ -493,38 +530,45 @@ fn control(st: &ApiState, id: &str, op: Control) -> Response {
     }
 }
 
-#[utoipa::path(post, path = "/v1/sims/{id}/pause", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
+#[utoipa::path(post, path = "/v1/sims/{id}/pause", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not possible in its state")))]
 async fn pause_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     control(&st, &id, Control::Pause)
 }
 
-#[utoipa::path(post, path = "/v1/sims/{id}/resume", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
+#[utoipa::path(post, path = "/v1/sims/{id}/resume", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not possible in its state"), (status = 422, description = "too heavy for one scheduler worker at its rate"), (status = 503, description = "the load budget (--max-load) is full")))]
 async fn resume_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     control(&st, &id, Control::Resume)
 }
 
-#[utoipa::path(post, path = "/v1/sims/{id}/reset", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, body = Problem)))]
+#[utoipa::path(post, path = "/v1/sims/{id}/reset", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not possible in its state")))]
 async fn reset_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     control(&st, &id, Control::Reset)
 }
 
 /// Step a paused or lockstep simulation: `?steps=N` or a body `{"steps": N}` (default 1).
-#[utoipa::path(post, path = "/v1/sims/{id}/step", params(("id" = String, Path), ("steps" = Option<u32>, Query)),
-    request_body(content = Option<StepRequest>), responses((status = 200, body = SimView), (status = 404, body = Problem), (status = 409, body = Problem)))]
+#[utoipa::path(post, path = "/v1/sims/{id}/step", params(("id" = String, Path), ("steps" = Option<u32>, Query, minimum = 1, maximum = 1_000_000, description = "steps to take (default 1; a body's `steps` wins)")),
+    request_body(content = Option<StepRequest>), responses((status = 200, body = SimView, description = "the steps were taken"), (status = 202, body = SimView, description = "the steps go on (progress: steps_pending of GET /v1/sims/{id})", headers(("Location" = String))), (status = 404, description = "no such simulation"), (status = 409, description = "running on its clock, already stepping, or cancelled"), (status = 422, description = "steps out of 1..=1000000"), (status = 503, description = "the server is shutting down")))]
 async fn step_sim(
     State(st): State<ApiState>,
     Path(id): Path<String>,
-    Query(q): Query<StepQuery>,
+    query: Result<Query<StepQuery>, axum::extract::rejection::QueryRejection>,
     body: Body,
 ) -> Response {
+    let query = match query {
+        Ok(Query(q)) => q.steps(),
+        Err(e) => Err(Problem::new(StatusCode::BAD_REQUEST, format!("query: {e}")).field("steps").into_response()),
+    };
+    let mut steps = match query {
+        Ok(s) => s,
+        Err(r) => return r,
+    };
     let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
         Ok(b) => b,
         Err(r) => return r,
     };
-    let mut steps = q.steps;
     if !bytes.iter().all(u8::is_ascii_whitespace) {
-        match serde_json::from_slice::<StepRequest>(&bytes) {
-            Ok(r) => steps = r.steps.or(steps),
+        match json_object::<Option<StepRequest>>(&bytes) {
+            Ok(r) => steps = r.and_then(|r| r.steps).or(steps),
             Err(e) => {
                 return Problem::new(StatusCode::BAD_REQUEST, format!("step request: {e}"))
                     .field("steps")
@@ -560,18 +604,25 @@ async fn step_sim(
 const STEP_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 #[utoipa::path(post, path = "/v1/sims/{id}/real_time_factor", params(("id" = String, Path)), request_body = RateRequest,
-    responses((status = 200, body = SimView), (status = 404, body = Problem), (status = 422, body = Problem)))]
+    responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not on the realtime clock"), (status = 422, description = "out of 0.001..=10000, or too heavy for one scheduler worker at that rate"), (status = 503, description = "the load budget (--max-load) is full")))]
 async fn set_rate(State(st): State<ApiState>, Path(id): Path<String>, body: Body) -> Response {
     let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
         Ok(b) => b,
         Err(r) => return r,
     };
-    match serde_json::from_slice::<RateRequest>(&bytes) {
+    match json_object::<RateRequest>(&bytes) {
         Ok(r) => control(&st, &id, Control::SetRealTimeFactor(r.real_time_factor)),
         Err(e) => Problem::new(StatusCode::BAD_REQUEST, format!("rate request: {e}"))
             .field("real_time_factor")
             .into_response(),
     }
+}
+
+/// `PUT` does what `POST` does (the rate is a property of the simulation).
+#[utoipa::path(put, path = "/v1/sims/{id}/real_time_factor", params(("id" = String, Path)), request_body = RateRequest,
+    responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not on the realtime clock"), (status = 422, description = "out of 0.001..=10000, or too heavy for one scheduler worker at that rate"), (status = 503, description = "the load budget (--max-load) is full")))]
+async fn put_rate(st: State<ApiState>, id: Path<String>, body: Body) -> Response {
+    set_rate(st, id, body).await
 }
 
 /// A recording's file name as REST takes it: a plain `*.mcap` name in the record
@@ -650,8 +701,8 @@ async fn list_recordings(State(st): State<ApiState>) -> Response {
 }
 
 /// Download a recording (an open one is readable up to its last flush).
-#[utoipa::path(get, path = "/v1/recordings/{name}", params(("name" = String, Path)),
-    responses((status = 200, content_type = "application/octet-stream"), (status = 400, body = Problem), (status = 404, body = Problem)))]
+#[utoipa::path(get, path = "/v1/recordings/{name}", params(("name" = String, Path, pattern = r"^[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*\.mcap$")),
+    responses((status = 200, content_type = "application/octet-stream", description = "the MCAP file", headers(("Content-Disposition" = String))), (status = 400, description = "not a plain .mcap file name"), (status = 404, description = "no such recording"), (status = 429, description = "--max-downloads downloads are running")))]
 async fn get_recording(State(st): State<ApiState>, Path(name): Path<String>) -> Response {
     if let Err(why) = check_recording_name(&name) {
         return bad_name("name", why);
@@ -714,14 +765,24 @@ impl tokio::io::AsyncRead for Permitted {
     }
 }
 
+/// The answer to a recording's start or stop.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct RecordingStarted {
+    pub sim: String,
+    /// The file's name in the record directory.
+    pub recording: String,
+    /// Where to download it.
+    pub url: String,
+}
+
 fn recording_reply(status: StatusCode, id: &str, name: &str) -> Response {
-    (status, Json(serde_json::json!({"sim": id, "recording": name, "url": format!("/v1/recordings/{name}")})))
-        .into_response()
+    let r = RecordingStarted { sim: id.to_owned(), recording: name.to_owned(), url: format!("/v1/recordings/{name}") };
+    (status, Json(r)).into_response()
 }
 
 /// Start recording a simulation to a new file in the record directory.
 #[utoipa::path(post, path = "/v1/sims/{id}/recording/start", params(("id" = String, Path)),
-    responses((status = 201), (status = 404, body = Problem), (status = 409, body = Problem)))]
+    responses((status = 201, body = RecordingStarted), (status = 404, description = "no such simulation"), (status = 409, description = "already recording"), (status = 500, description = "the record directory cannot be written")))]
 async fn start_recording(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     let reg = st.registry.clone();
     let i = id.clone();
@@ -734,12 +795,14 @@ async fn start_recording(State(st): State<ApiState>, Path(id): Path<String>) -> 
 
 /// Stop recording: the file is finished with its summary and index.
 #[utoipa::path(post, path = "/v1/sims/{id}/recording/stop", params(("id" = String, Path)),
-    responses((status = 200), (status = 404, body = Problem), (status = 409, body = Problem)))]
+    responses((status = 200, body = RecordingStarted, description = "stopped, the file finished with its index"), (status = 202, body = RecordingStarted, description = "stopped; the file is still being written (its own backlog of messages) and is finished after it"), (status = 404, description = "no such simulation"), (status = 409, description = "not recording"), (status = 500, description = "the file could not be finished")))]
 async fn stop_recording(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     let reg = st.registry.clone();
     let i = id.clone();
     match tokio::task::spawn_blocking(move || reg.stop_recording(&i)).await {
-        Ok(Ok(name)) => recording_reply(StatusCode::OK, &id, &name),
+        Ok(Ok((name, true))) => recording_reply(StatusCode::OK, &id, &name),
+        // Another recording's backlog is not the cause (each has its own lane): this one's is.
+        Ok(Ok((name, false))) => recording_reply(StatusCode::ACCEPTED, &id, &name),
         Ok(Err(e)) => Problem::from(e).into_response(),
         Err(e) => join_failed("stop recording", &e),
     }
@@ -750,14 +813,18 @@ async fn stop_recording(State(st): State<ApiState>, Path(id): Path<String>) -> R
 #[serde(deny_unknown_fields)]
 pub struct ReplayRequest {
     /// The recording's file name (see `/v1/recordings`).
+    #[schema(pattern = r"^[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*\.mcap$")]
     pub recording: String,
     /// Speed relative to the recording (default 1).
+    #[schema(minimum = 0.001, maximum = 10000.0)]
     pub rate: Option<f64>,
     /// Start again at the end (default false).
     #[serde(rename = "loop")]
     pub looped: Option<bool>,
-    /// Simulated times [s] to start and end at.
+    /// Simulated times [s] to start and end at (`end` not before `start`).
+    #[schema(minimum = 0.0, maximum = 3.2e8)]
     pub start: Option<f64>,
+    #[schema(minimum = 0.0, maximum = 3.2e8)]
     pub end: Option<f64>,
     /// Key suffixes to replay (default `state`, `events`).
     pub topics: Option<Vec<String>>,
@@ -797,13 +864,13 @@ fn replay_view(r: &crate::replay::Replay) -> ReplayView {
 /// Replay a recording over Zenoh (paced by its recorded simulation time, scaled by `rate`);
 /// pause, resume and seek it through its `control` queryable.
 #[utoipa::path(post, path = "/v1/replays", request_body = ReplayRequest,
-    responses((status = 201, body = ReplayView), (status = 400, body = Problem), (status = 404, body = Problem), (status = 409, body = Problem)))]
+    responses((status = 201, body = ReplayView), (status = 404, description = "no such recording"), (status = 409, description = "the recording cannot be replayed (unreadable, or nothing on the topics in the window)"), (status = 422, description = "an option out of its range, or a file or message over the server's limits"), (status = 429, description = "--max-replays replays are running")))]
 async fn create_replay(State(st): State<ApiState>, body: Body) -> Response {
     let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
         Ok(b) => b,
         Err(r) => return r,
     };
-    let req: ReplayRequest = match serde_json::from_slice(&bytes) {
+    let req: ReplayRequest = match json_object(&bytes) {
         Ok(r) => r,
         Err(e) => return Problem::new(StatusCode::BAD_REQUEST, format!("replay request: {e}")).into_response(),
     };
@@ -834,7 +901,7 @@ async fn list_replays(State(st): State<ApiState>) -> Json<Vec<ReplayView>> {
     Json(st.registry.replays.lock().values().map(replay_view).collect())
 }
 
-#[utoipa::path(get, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 200, body = ReplayView), (status = 404, body = Problem)))]
+#[utoipa::path(get, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 200, body = ReplayView), (status = 404, description = "no such replay")))]
 async fn get_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     match st.registry.replays.lock().get(&id) {
         Some(r) => Json(replay_view(r)).into_response(),
@@ -842,7 +909,7 @@ async fn get_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Respo
     }
 }
 
-#[utoipa::path(delete, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 204), (status = 404, body = Problem)))]
+#[utoipa::path(delete, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 204, description = "stopped"), (status = 404, description = "no such replay")))]
 async fn delete_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     let reg = st.registry.clone();
     match tokio::task::spawn_blocking(move || reg.stop_replay(&id)).await {
@@ -852,11 +919,8 @@ async fn delete_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Re
     }
 }
 
-async fn openapi() -> Response {
-    match ApiDoc::openapi().to_json() {
-        Ok(s) => ([(header::CONTENT_TYPE, "application/json")], s).into_response(),
-        Err(e) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()).into_response(),
-    }
+async fn openapi(State(st): State<ApiState>) -> Json<serde_json::Value> {
+    Json(crate::api_doc::document(ApiDoc::openapi(), &st.registry.limits, st.api_token.is_some()))
 }
 
 #[utoipa::path(get, path = "/healthz", responses((status = 200, description = "the server is up")))]

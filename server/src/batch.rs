@@ -236,7 +236,7 @@ pub fn run(
     let wall_time = start.elapsed();
     if let Some(recorder) = recorder {
         if let Some(rec) = host.take_recording() {
-            rec.close(Duration::from_secs(60)).map_err(RunError::Close)?;
+            rec.close(Duration::from_secs(60)).map_err(|e| RunError::Close(e.to_string()))?;
         }
         recorder.stop(Duration::from_secs(10));
     }

@@ -5,6 +5,7 @@
 //! batch runner on the same core.
 
 pub mod api;
+pub mod api_doc;
 pub mod batch;
 pub mod bus;
 pub mod config;

@@ -17,15 +17,16 @@
 //! `usmd recover` rewrites the file with a summary and index. A clean finish writes both.
 //!
 //! The recorder never blocks stepping: hosted simulations hand messages to one recorder
-//! thread through a bounded queue ([`QUEUE_CAPACITY`]); when it is full the message is
-//! dropped, counted in the simulation's status, and an event saying how many were lost is
+//! thread, each recording through its own bounded lane ([`LANE_JOBS`], [`LANE_BYTES`], all
+//! together [`QUEUE_BYTES`]) that the thread serves in turn; when a lane is full the message
+//! is dropped, counted in the simulation's status, and an event saying how many were lost is
 //! written into the file before the next message that gets through.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
-use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, RecvTimeoutError, SyncSender};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -46,8 +47,6 @@ pub const FORMAT: &str = "usm-recording/1";
 pub const SCENARIO_METADATA: &str = "usm.scenario";
 /// Metadata record with the session facts (format, server version, sim id, ...).
 pub const SESSION_METADATA: &str = "usm.session";
-/// Messages the recorder thread may have queued before new ones are dropped.
-pub const QUEUE_CAPACITY: usize = 65_536;
 /// Bytes of messages the recorder thread may have queued (all recordings together) before
 /// new ones are dropped: the queue is bounded in memory, not only in messages.
 pub const QUEUE_BYTES: usize = 256 << 20;
@@ -458,7 +457,6 @@ enum Job {
     Discard {
         id: u64,
     },
-    Stop,
 }
 
 /// The most one recording may hold; reaching either ends it cleanly (summary and index),
@@ -500,28 +498,60 @@ pub fn recording_failures() -> u64 {
     FAILURES.load(std::sync::atomic::Ordering::Relaxed)
 }
 
-/// The recorder thread and its queue.
+/// One recording's queue: its jobs in order (open, messages, close), served in turn with
+/// every other recording's, so that a recording that produces more than the disk takes
+/// loses its own messages and delays only its own close, never another's.
+#[derive(Default)]
+struct Lane {
+    jobs: Mutex<VecDeque<Job>>,
+    /// Bytes of message data in `jobs`.
+    bytes: std::sync::atomic::AtomicUsize,
+}
+
+impl std::fmt::Debug for Lane {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Lane").field("bytes", &self.bytes).finish_non_exhaustive()
+    }
+}
+
+/// What the recorder thread is woken by.
+#[derive(Debug)]
+struct Shared {
+    /// Lanes of the open recordings, in the order the thread serves them.
+    lanes: Mutex<Vec<Arc<Lane>>>,
+    /// Bytes of message data queued in all lanes.
+    queued_bytes: std::sync::atomic::AtomicUsize,
+    stop: std::sync::atomic::AtomicBool,
+    /// Rung (never blocking: capacity 1, `try_send`) when a lane gets a job.
+    doorbell: SyncSender<()>,
+}
+
+impl Shared {
+    fn ring(&self) {
+        let _ = self.doorbell.try_send(());
+    }
+}
+
+/// The recorder thread and its lanes.
 #[derive(Debug)]
 pub struct Recorder {
-    tx: SyncSender<Job>,
-    /// Bytes of message data queued and not yet written.
-    queued_bytes: Arc<std::sync::atomic::AtomicUsize>,
+    shared: Arc<Shared>,
     thread: Mutex<Option<JoinHandle<()>>>,
     next_id: std::sync::atomic::AtomicU64,
 }
 
 impl Recorder {
     pub fn start() -> std::io::Result<Arc<Self>> {
-        let (tx, rx) = sync_channel(QUEUE_CAPACITY);
-        let queued_bytes = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let q = queued_bytes.clone();
-        let thread = std::thread::Builder::new().name("usm-recorder".into()).spawn(move || run(&rx, &q))?;
-        Ok(Arc::new(Self {
-            tx,
-            queued_bytes,
-            thread: Mutex::new(Some(thread)),
-            next_id: std::sync::atomic::AtomicU64::new(1),
-        }))
+        let (doorbell, rx) = sync_channel(1);
+        let shared = Arc::new(Shared {
+            lanes: Mutex::new(Vec::new()),
+            queued_bytes: std::sync::atomic::AtomicUsize::new(0),
+            stop: std::sync::atomic::AtomicBool::new(false),
+            doorbell,
+        });
+        let sh = shared.clone();
+        let thread = std::thread::Builder::new().name("usm-recorder".into()).spawn(move || run(&sh, &rx))?;
+        Ok(Arc::new(Self { shared, thread: Mutex::new(Some(thread)), next_id: std::sync::atomic::AtomicU64::new(1) }))
     }
 
     /// Hand a created session file to the recorder thread.
@@ -531,17 +561,22 @@ impl Recorder {
 
     /// Hand a created session file to the recorder thread, with limits.
     pub fn attach_limited(&self, file: SessionFile, limits: RecordingLimits) -> Result<Recording, RecordError> {
+        if self.shared.stop.load(std::sync::atomic::Ordering::Acquire) {
+            return Err(RecordError::Stopped);
+        }
         let id = self.next_id.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let path = file.path().to_owned();
         let ended = Arc::new(Ended::default());
-        self.tx
-            .send(Job::Open { id, file: Box::new(file), limits, ended: ended.clone() })
-            .map_err(|_| RecordError::Stopped)?;
+        let lane = Arc::new(Lane::default());
+        lane.jobs.lock().push_back(Job::Open { id, file: Box::new(file), limits, ended: ended.clone() });
+        self.shared.lanes.lock().push(lane.clone());
+        self.shared.ring();
         Ok(Recording {
             id,
             path,
-            tx: self.tx.clone(),
-            queued_bytes: self.queued_bytes.clone(),
+            lane,
+            shared: self.shared.clone(),
+            max_lane_jobs: LANE_JOBS,
             lost: 0,
             blocking: false,
             ended,
@@ -557,14 +592,26 @@ impl Recorder {
         Ok(r)
     }
 
-    /// Finish every open file and stop the thread (bounded by `timeout`).
+    /// Write what is queued, finish every open file and stop the thread (bounded by
+    /// `timeout`).
     pub fn stop(&self, timeout: Duration) {
-        let _ = self.tx.send(Job::Stop);
+        self.shared.stop.store(true, std::sync::atomic::Ordering::Release);
+        self.shared.ring();
         if let Some(t) = self.thread.lock().take() {
             crate::scheduler::join_until(t, Instant::now() + timeout, "the recorder (finishing its files)");
         }
     }
 }
+
+/// Jobs one lane may hold before new messages are dropped.
+pub const LANE_JOBS: usize = 16_384;
+/// Bytes of messages one lane may hold before new ones are dropped (a quarter of the whole).
+pub const LANE_BYTES: usize = QUEUE_BYTES / 4;
+/// Bytes every lane may hold even when the lanes together are at [`QUEUE_BYTES`]: heavy
+/// recordings fill the whole, and a light one still records.
+pub const LANE_RESERVE_BYTES: usize = 256 << 10;
+/// Jobs the recorder takes from one lane before it turns to the next.
+const TURN_JOBS: usize = 64;
 
 /// A simulation's handle on its open recording. Dropping it finishes the file (without
 /// waiting); [`Recording::close`] waits; [`Recording::discard`] removes it.
@@ -572,8 +619,9 @@ impl Recorder {
 pub struct Recording {
     id: u64,
     path: PathBuf,
-    tx: SyncSender<Job>,
-    queued_bytes: Arc<std::sync::atomic::AtomicUsize>,
+    lane: Arc<Lane>,
+    shared: Arc<Shared>,
+    max_lane_jobs: usize,
     /// Messages dropped because the queue was full.
     pub lost: u64,
     blocking: bool,
@@ -596,55 +644,80 @@ impl Recording {
         self.ended.get()
     }
 
-    /// Queue a message without blocking; a full queue drops it and counts the loss.
+    /// Whether a message of `len` bytes fits in this lane now.
+    fn fits(&self, len: usize) -> bool {
+        use std::sync::atomic::Ordering;
+        let lane = self.lane.bytes.load(Ordering::Acquire).saturating_add(len);
+        let all = self.shared.queued_bytes.load(Ordering::Acquire).saturating_add(len);
+        self.lane.jobs.lock().len() < self.max_lane_jobs
+            && lane <= LANE_BYTES
+            && (all <= QUEUE_BYTES || lane <= LANE_RESERVE_BYTES)
+    }
+
+    /// Queue a message without blocking; a full lane drops it and counts the loss.
     pub fn record(&mut self, topic: Topic, log_ns: u64, publish_ns: u64, data: Vec<u8>) {
         use std::sync::atomic::Ordering;
         let len = data.len();
-        let job = Job::Message { id: self.id, topic, log_ns, publish_ns, data, lost: self.lost };
         if self.blocking {
-            self.queued_bytes.fetch_add(len, Ordering::AcqRel);
-            if self.tx.send(job).is_err() {
-                self.queued_bytes.fetch_sub(len, Ordering::AcqRel);
-                self.lost += 1;
+            // Batch runs: wait for the recorder (bounded: it writes while we wait).
+            let t0 = Instant::now();
+            while !self.fits(len) && t0.elapsed() < Duration::from_secs(60) {
+                std::thread::sleep(Duration::from_millis(1));
             }
-            return;
         }
-        if self.queued_bytes.fetch_add(len, Ordering::AcqRel).saturating_add(len) > QUEUE_BYTES {
-            self.queued_bytes.fetch_sub(len, Ordering::AcqRel);
+        if !self.fits(len) || self.shared.stop.load(Ordering::Acquire) {
             self.lost += 1;
             return;
         }
-        match self.tx.try_send(job) {
-            Ok(()) => {}
-            Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => {
-                self.queued_bytes.fetch_sub(len, Ordering::AcqRel);
-                self.lost += 1;
-            }
-        }
+        self.lane.bytes.fetch_add(len, Ordering::AcqRel);
+        self.shared.queued_bytes.fetch_add(len, Ordering::AcqRel);
+        self.lane.jobs.lock().push_back(Job::Message { id: self.id, topic, log_ns, publish_ns, data, lost: self.lost });
+        self.shared.ring();
     }
 
-    /// Finish the file (summary, index) and wait for it, at most `timeout`.
-    pub fn close(mut self, timeout: Duration) -> Result<(), String> {
+    fn push(&self, job: Job) {
+        self.lane.jobs.lock().push_back(job);
+        self.shared.ring();
+    }
+
+    /// Finish the file (summary, index) and wait for it, at most `timeout`. Past it the
+    /// recorder still finishes the file, after the messages queued before the close.
+    pub fn close(mut self, timeout: Duration) -> Result<(), CloseError> {
         self.closed = true;
         let (done_tx, done_rx) = std::sync::mpsc::channel();
-        self.tx
-            .send(Job::Close { id: self.id, done: Some(done_tx) })
-            .map_err(|_| "the recorder has stopped".to_owned())?;
-        done_rx.recv_timeout(timeout).map_err(|_| format!("{}: not finished within {timeout:?}", self.name()))?
+        self.push(Job::Close { id: self.id, done: Some(done_tx) });
+        match done_rx.recv_timeout(timeout) {
+            Ok(result) => result.map_err(CloseError::Failed),
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => Err(CloseError::Pending(self.name())),
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                Err(CloseError::Failed("the recorder has stopped".to_owned()))
+            }
+        }
     }
 
     /// Remove the file: the session it was opened for never started.
     pub fn discard(mut self) {
         self.closed = true;
-        let _ = self.tx.send(Job::Discard { id: self.id });
+        self.push(Job::Discard { id: self.id });
     }
+}
+
+/// Why [`Recording::close`] returned without a finished file.
+#[derive(Debug, thiserror::Error)]
+pub enum CloseError {
+    /// Not finished within the wait: the recorder finishes it after the messages queued
+    /// before the close.
+    #[error("{0}: still being written (the recorder finishes it after the messages queued before the stop)")]
+    Pending(String),
+    #[error("{0}")]
+    Failed(String),
 }
 
 impl Drop for Recording {
     fn drop(&mut self) {
         if !self.closed {
-            // Never blocks: a full queue or a stopped recorder means shutdown finishes it.
-            let _ = self.tx.try_send(Job::Close { id: self.id, done: None });
+            // Never blocks: a short lock of this recording's lane.
+            self.push(Job::Close { id: self.id, done: None });
         }
     }
 }
@@ -656,95 +729,145 @@ struct Open {
     ended: Arc<Ended>,
 }
 
-fn run(rx: &Receiver<Job>, queued_bytes: &std::sync::atomic::AtomicUsize) {
-    let mut files: HashMap<u64, Open> = HashMap::new();
-    let mut failed: HashMap<u64, String> = HashMap::new();
-    // A file is ended (by an error or a limit) where it happens; the simulation hears of it
-    // through `Ended` and stops recording at its next step.
-    let fail = |failed: &mut HashMap<u64, String>, id: u64, open: &Open, why: String| {
-        tracing::error!("recording {}: {why}; this recording stops", open.file.path().display());
-        FAILURES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let name = open.file.path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        open.ended.set(format!("recording {name} failed: {}", scrub_path(&why, open.file.path())));
-        failed.insert(id, why);
-    };
-    loop {
-        let job = rx.recv_timeout(FLUSH_INTERVAL / 4);
-        let now = Instant::now();
+/// The recorder's files and what it does with each job.
+#[derive(Default)]
+struct Files {
+    open: HashMap<u64, Open>,
+    failed: HashMap<u64, String>,
+}
+
+impl Files {
+    /// A file is ended (by an error or a limit) where it happens; the simulation hears of it
+    /// through `Ended` and stops recording at its next step.
+    fn fail(&mut self, id: u64, why: String) {
+        if let Some(open) = self.open.remove(&id) {
+            tracing::error!("recording {}: {why}; this recording stops", open.file.path().display());
+            FAILURES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let name = open.file.path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            open.ended.set(format!("recording {name} failed: {}", scrub_path(&why, open.file.path())));
+        }
+        self.failed.insert(id, why);
+    }
+
+    /// Do one job; true when it ended its recording (its lane is done).
+    fn apply(&mut self, job: Job, queued_bytes: &std::sync::atomic::AtomicUsize, lane: &Lane) -> bool {
         match job {
-            Ok(Job::Open { id, file, limits, ended }) => {
-                files.insert(id, Open { file, limits, ended });
+            Job::Open { id, file, limits, ended } => {
+                self.open.insert(id, Open { file, limits, ended });
+                false
             }
-            Ok(Job::Message { id, topic, log_ns, publish_ns, data, lost }) => {
+            Job::Message { id, topic, log_ns, publish_ns, data, lost } => {
                 queued_bytes.fetch_sub(data.len(), std::sync::atomic::Ordering::AcqRel);
-                if let Some(open) = files.get_mut(&id) {
-                    if let Err(e) = open.file.write(topic, log_ns, publish_ns, &data, lost) {
-                        fail(&mut failed, id, open, e.to_string());
-                        files.remove(&id);
-                    } else if open.file.bytes() >= open.limits.max_bytes
-                        || open.file.span_ns() >= open.limits.max_span_ns
-                    {
-                        let why = if open.file.bytes() >= open.limits.max_bytes {
-                            format!("reached its size limit of {} bytes", open.limits.max_bytes)
-                        } else {
-                            format!("reached its duration limit of {} s", open.limits.max_span_ns as f64 * 1e-9)
-                        };
-                        if let Some(open) = files.remove(&id) {
-                            let name = open.file.path().file_name().map(|n| n.to_string_lossy().into_owned());
-                            let name = name.unwrap_or_default();
-                            match open.file.finish() {
-                                Ok(()) => {
-                                    tracing::info!("recording {name} {why}: closed");
-                                    open.ended.set(format!("recording {name} {why}: closed with its index"));
-                                }
-                                Err(e) => open.ended.set(format!("recording {name} {why}; closing it failed: {e}")),
+                lane.bytes.fetch_sub(data.len(), std::sync::atomic::Ordering::AcqRel);
+                let Some(open) = self.open.get_mut(&id) else { return false };
+                if let Err(e) = open.file.write(topic, log_ns, publish_ns, &data, lost) {
+                    self.fail(id, e.to_string());
+                } else if open.file.bytes() >= open.limits.max_bytes || open.file.span_ns() >= open.limits.max_span_ns {
+                    let why = if open.file.bytes() >= open.limits.max_bytes {
+                        format!("reached its size limit of {} bytes", open.limits.max_bytes)
+                    } else {
+                        format!("reached its duration limit of {} s", open.limits.max_span_ns as f64 * 1e-9)
+                    };
+                    if let Some(open) = self.open.remove(&id) {
+                        let name = open.file.path().file_name().map(|n| n.to_string_lossy().into_owned());
+                        let name = name.unwrap_or_default();
+                        match open.file.finish() {
+                            Ok(()) => {
+                                tracing::info!("recording {name} {why}: closed");
+                                open.ended.set(format!("recording {name} {why}: closed with its index"));
                             }
-                            failed.insert(id, why);
+                            Err(e) => open.ended.set(format!("recording {name} {why}; closing it failed: {e}")),
                         }
+                        self.failed.insert(id, why);
                     }
                 }
+                false
             }
-            Ok(Job::Close { id, done }) => {
-                let result = match files.remove(&id) {
+            Job::Close { id, done } => {
+                let result = match self.open.remove(&id) {
                     Some(open) => open.file.finish().map_err(|e| e.to_string()),
-                    None => Err(failed.remove(&id).unwrap_or_else(|| "no such open recording".into())),
+                    None => Err(self.failed.remove(&id).unwrap_or_else(|| "no such open recording".into())),
                 };
                 if let Some(done) = done {
                     let _ = done.send(result);
                 }
+                true
             }
-            Ok(Job::Discard { id }) => {
-                if let Some(open) = files.remove(&id) {
+            Job::Discard { id } => {
+                if let Some(open) = self.open.remove(&id) {
                     let path = open.file.path().to_owned();
                     drop(open);
                     if let Err(e) = std::fs::remove_file(&path) {
                         tracing::warn!("removing {}: {e}", path.display());
                     }
                 }
-                failed.remove(&id);
-            }
-            Ok(Job::Stop) | Err(RecvTimeoutError::Disconnected) => {
-                for (_, open) in files.drain() {
-                    let path = open.file.path().display().to_string();
-                    if let Err(e) = open.file.finish() {
-                        tracing::error!("finishing {path}: {e}");
-                    } else {
-                        tracing::info!("recording closed: {path}");
-                    }
-                }
-                return;
-            }
-            Err(RecvTimeoutError::Timeout) => {}
-        }
-        let mut broken = Vec::new();
-        for (id, open) in &mut files {
-            if let Err(e) = open.file.flush_if_due(now) {
-                broken.push((*id, e.to_string()));
+                self.failed.remove(&id);
+                true
             }
         }
+    }
+
+    fn flush_due(&mut self, now: Instant) {
+        let broken: Vec<(u64, String)> = self
+            .open
+            .iter_mut()
+            .filter_map(|(id, open)| open.file.flush_if_due(now).err().map(|e| (*id, e.to_string())))
+            .collect();
         for (id, why) in broken {
-            if let Some(open) = files.remove(&id) {
-                fail(&mut failed, id, &open, why);
+            self.fail(id, why);
+        }
+    }
+}
+
+fn run(shared: &Shared, doorbell: &Receiver<()>) {
+    use std::sync::atomic::Ordering;
+    let mut files = Files::default();
+    let mut last_flush_check = Instant::now();
+    loop {
+        let stopping = shared.stop.load(Ordering::Acquire);
+        let lanes: Vec<Arc<Lane>> = shared.lanes.lock().clone();
+        let mut worked = false;
+        let mut done_lanes = Vec::new();
+        for lane in &lanes {
+            for _ in 0..TURN_JOBS {
+                // The lane's lock is held only to take a job, never while writing.
+                let Some(job) = lane.jobs.lock().pop_front() else { break };
+                worked = true;
+                if files.apply(job, &shared.queued_bytes, lane) {
+                    done_lanes.push(lane.clone());
+                    break;
+                }
+            }
+        }
+        if !done_lanes.is_empty() {
+            shared.lanes.lock().retain(|l| !done_lanes.iter().any(|d| Arc::ptr_eq(l, d)));
+        }
+        let now = Instant::now();
+        if now.duration_since(last_flush_check) >= FLUSH_INTERVAL / 4 {
+            files.flush_due(now);
+            last_flush_check = now;
+        }
+        if stopping && !worked {
+            // Everything queued before the stop is written: finish what is still open.
+            for (_, open) in files.open.drain() {
+                let path = open.file.path().display().to_string();
+                if let Err(e) = open.file.finish() {
+                    tracing::error!("finishing {path}: {e}");
+                } else {
+                    tracing::info!("recording closed: {path}");
+                }
+            }
+            return;
+        }
+        if !worked {
+            match doorbell.recv_timeout(FLUSH_INTERVAL / 4) {
+                Ok(()) | Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => {
+                    if shared.stop.load(Ordering::Acquire) {
+                        continue;
+                    }
+                    std::thread::sleep(FLUSH_INTERVAL / 4);
+                }
             }
         }
     }
@@ -774,13 +897,48 @@ mod tests {
         assert_eq!(utc_stamp(1_797_033_600 + 3_723), "20261212T010203Z");
     }
 
-    #[test]
-    fn a_full_queue_drops_counts_and_writes_the_loss_into_the_file() {
+    /// A recorder's shared part with no thread yet, and its doorbell.
+    fn unstarted() -> (Arc<Shared>, Receiver<()>) {
+        let (doorbell, rx) = sync_channel(1);
+        let shared = Arc::new(Shared {
+            lanes: Mutex::new(Vec::new()),
+            queued_bytes: std::sync::atomic::AtomicUsize::new(0),
+            stop: std::sync::atomic::AtomicBool::new(false),
+            doorbell,
+        });
+        (shared, rx)
+    }
+
+    fn recording_on(
+        shared: &Arc<Shared>,
+        id: u64,
+        path: PathBuf,
+        first: Option<Job>,
+        max_lane_jobs: usize,
+    ) -> Recording {
+        let lane = Arc::new(Lane::default());
+        if let Some(job) = first {
+            lane.jobs.lock().push_back(job);
+        }
+        shared.lanes.lock().push(lane.clone());
+        Recording {
+            id,
+            path,
+            lane,
+            shared: shared.clone(),
+            max_lane_jobs,
+            lost: 0,
+            blocking: false,
+            ended: Default::default(),
+            closed: true,
+        }
+    }
+
+    fn session(dir: &Path, name: &str) -> (PathBuf, SessionFile) {
         let scenario = usm_core::Scenario::from_json(include_str!("../../scenarios/paper-case-1.json")).unwrap();
         let model = Arc::new(Model::from_scenario(&scenario));
-        let dir = std::env::temp_dir().join(format!("usm-loss-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("loss.mcap");
+        std::fs::create_dir_all(dir).unwrap();
+        let path = dir.join(name);
         let info = SessionInfo {
             sim_id: "t-1".into(),
             server_id: "t".into(),
@@ -788,38 +946,33 @@ mod tests {
             step_hz: 100,
         };
         let file = SessionFile::create(&path, &info, model).unwrap();
-        // A queue of 2 with nobody draining it yet: the open job and one message fit.
-        let (tx, rx) = sync_channel(2);
-        tx.send(Job::Open {
-            id: 1,
-            file: Box::new(file),
-            limits: RecordingLimits::default(),
-            ended: Default::default(),
-        })
-        .unwrap();
-        let queued = Arc::new(std::sync::atomic::AtomicUsize::new(0));
-        let mut rec = Recording {
-            id: 1,
-            path: path.clone(),
-            tx,
-            queued_bytes: queued.clone(),
-            lost: 0,
-            blocking: false,
-            ended: Default::default(),
-            closed: true,
-        };
+        (path, file)
+    }
+
+    #[test]
+    fn a_full_queue_drops_counts_and_writes_the_loss_into_the_file() {
+        let dir = std::env::temp_dir().join(format!("usm-loss-{}", std::process::id()));
+        let (path, file) = session(&dir, "loss.mcap");
+        // A lane of 2 with nobody draining it yet: the open job and one message fit.
+        let (shared, rx) = unstarted();
+        let open =
+            Job::Open { id: 1, file: Box::new(file), limits: RecordingLimits::default(), ended: Default::default() };
+        let mut rec = recording_on(&shared, 1, path.clone(), Some(open), 2);
         let ev = |k: u64| v1::Event { step: k, message: format!("event {k}"), ..Default::default() }.encode_to_vec();
         rec.record(Topic::Events, 0, 1, ev(0));
         rec.record(Topic::Events, 10, 2, ev(1));
         rec.record(Topic::Events, 20, 3, ev(2));
         assert_eq!(rec.lost, 2);
-        let thread = std::thread::spawn(move || run(&rx, &queued));
-        // Wait for queue space this time (the thread has only just started draining), so that
+        let sh = shared.clone();
+        let thread = std::thread::spawn(move || run(&sh, &rx));
+        // Wait for lane space this time (the thread has only just started draining), so that
         // this message gets through and carries the loss count.
         rec.blocking = true;
         rec.record(Topic::Events, 30, 4, ev(3));
         assert_eq!(rec.lost, 2);
         rec.close(Duration::from_secs(10)).unwrap();
+        shared.stop.store(true, std::sync::atomic::Ordering::Release);
+        shared.ring();
         thread.join().unwrap();
         let rec = crate::session_file::RecordedSession::read(&path).unwrap();
         let texts: Vec<String> = rec
@@ -832,6 +985,43 @@ mod tests {
         assert_eq!(texts[0], "event 0");
         assert!(texts[1].starts_with("2 message(s) lost before this point"), "{texts:?}");
         assert_eq!(texts[2], "event 3");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// Issue 16: one queue for all recordings made every recording's close wait behind the
+    /// heaviest one's backlog (stops answered 500 after 10 s). With a lane each, a light
+    /// recording's close is done after a turn of the heavy one's, long before its backlog.
+    #[test]
+    fn a_recording_backlog_delays_no_other_recordings_close() {
+        let dir = std::env::temp_dir().join(format!("usm-lanes-{}", std::process::id()));
+        let (heavy_path, heavy_file) = session(&dir, "heavy.mcap");
+        let (light_path, light_file) = session(&dir, "light.mcap");
+        let (shared, rx) = unstarted();
+        let open = |id, file| Job::Open {
+            id,
+            file: Box::new(file),
+            limits: RecordingLimits::default(),
+            ended: Default::default(),
+        };
+        let mut heavy = recording_on(&shared, 1, heavy_path, Some(open(1, heavy_file)), LANE_JOBS);
+        let light = recording_on(&shared, 2, light_path, Some(open(2, light_file)), LANE_JOBS);
+        let backlog = 10_000;
+        for k in 0..backlog {
+            heavy.record(Topic::State, k * 10_000_000, k, vec![7u8; 4096]);
+        }
+        assert_eq!(heavy.lost, 0);
+        let sh = shared.clone();
+        let thread = std::thread::spawn(move || run(&sh, &rx));
+        light.close(Duration::from_secs(10)).unwrap();
+        let left = heavy.lane.jobs.lock().len();
+        assert!(left > backlog as usize / 2, "the light close waited for the heavy backlog ({left} jobs left)");
+        heavy.closed = false;
+        drop(heavy);
+        shared.stop.store(true, std::sync::atomic::Ordering::Release);
+        shared.ring();
+        thread.join().unwrap();
+        assert!(shared.lanes.lock().is_empty());
+        assert_eq!(shared.queued_bytes.load(std::sync::atomic::Ordering::Relaxed), 0);
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -848,27 +1038,46 @@ mod tests {
 mod queue_bytes_tests {
     use super::*;
 
-    /// The queue is bounded in bytes too: a message that would take the queued bytes of all
-    /// recordings past QUEUE_BYTES is dropped and counted, whatever the message count.
+    /// The lanes are bounded in bytes too: past QUEUE_BYTES for all of them together, a
+    /// lane over its reserve drops and counts, whatever the message count; a light lane
+    /// still records.
     #[test]
     fn a_queue_full_of_bytes_drops_and_counts() {
-        let (tx, rx) = sync_channel(QUEUE_CAPACITY);
-        let queued = Arc::new(std::sync::atomic::AtomicUsize::new(QUEUE_BYTES - 10));
+        let (doorbell, _rx) = sync_channel(1);
+        let shared = Arc::new(Shared {
+            lanes: Mutex::new(Vec::new()),
+            queued_bytes: std::sync::atomic::AtomicUsize::new(QUEUE_BYTES - 10),
+            stop: std::sync::atomic::AtomicBool::new(false),
+            doorbell,
+        });
+        let lane = Arc::new(Lane::default());
         let mut rec = Recording {
             id: 1,
             path: PathBuf::from("x.mcap"),
-            tx,
-            queued_bytes: queued.clone(),
+            lane: lane.clone(),
+            shared: shared.clone(),
+            max_lane_jobs: LANE_JOBS,
             lost: 0,
             blocking: false,
             ended: Default::default(),
             closed: true,
         };
+        // A light lane (within its reserve) records although the whole is full.
+        rec.record(Topic::Events, 0, 0, vec![0; 100]);
+        assert_eq!(rec.lost, 0);
+        // A heavy one does not.
+        lane.bytes.store(LANE_RESERVE_BYTES, std::sync::atomic::Ordering::Relaxed);
+        shared.queued_bytes.store(QUEUE_BYTES - 10, std::sync::atomic::Ordering::Relaxed);
         rec.record(Topic::Events, 0, 0, vec![0; 100]);
         assert_eq!(rec.lost, 1);
         rec.record(Topic::Events, 0, 0, vec![0; 10]);
         assert_eq!(rec.lost, 1);
-        assert_eq!(queued.load(std::sync::atomic::Ordering::Relaxed), QUEUE_BYTES);
-        assert!(rx.try_recv().is_ok());
+        assert_eq!(shared.queued_bytes.load(std::sync::atomic::Ordering::Relaxed), QUEUE_BYTES);
+        assert_eq!(lane.jobs.lock().len(), 2);
+        // One lane never holds more than LANE_BYTES.
+        lane.bytes.store(LANE_BYTES, std::sync::atomic::Ordering::Relaxed);
+        shared.queued_bytes.store(0, std::sync::atomic::Ordering::Relaxed);
+        rec.record(Topic::Events, 0, 0, vec![0; 1]);
+        assert_eq!(rec.lost, 2);
     }
 }

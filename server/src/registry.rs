@@ -186,6 +186,10 @@ pub enum RegistryError {
     Conflict(String),
     #[error("{0}")]
     Forbidden(String),
+    /// The simulation alone needs more CPU than a scheduler worker has (422, naming the
+    /// field to lower).
+    #[error("{1}")]
+    TooHeavy(&'static str, String),
     /// The server has no CPU left for this (503): its realtime simulations would get late.
     #[error("the server is full: {0}")]
     Full(String),
@@ -280,6 +284,8 @@ fn probe_step_cost(h: &Hosted) -> f64 {
 
 /// How long stopping a recording may wait for the recorder to finish the file.
 const CLOSE_TIMEOUT: Duration = Duration::from_secs(10);
+/// How long a delete waits for its recording's file to be finished.
+const DELETE_CLOSE_WAIT: Duration = Duration::from_secs(2);
 
 impl Registry {
     pub fn new(
@@ -353,8 +359,9 @@ impl Registry {
         Ok(name)
     }
 
-    /// Stop recording: the file gets its summary and index; returns the file name.
-    pub fn stop_recording(&self, id: &str) -> Result<String, RegistryError> {
+    /// Stop recording: the file gets its summary and index; returns the file name and
+    /// whether the file is finished (else the recorder finishes it after what was queued).
+    pub fn stop_recording(&self, id: &str) -> Result<(String, bool), RegistryError> {
         let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
         let (rec, ev) = {
             let mut h = entry.hosted.lock();
@@ -368,8 +375,11 @@ impl Registry {
         entry.publish_event(ev);
         let rec = rec.ok_or_else(|| RegistryError::Conflict(format!("simulation {id} is not recording")))?;
         let name = rec.name();
-        rec.close(CLOSE_TIMEOUT).map_err(RegistryError::Recording)?;
-        Ok(name)
+        match rec.close(CLOSE_TIMEOUT) {
+            Ok(()) => Ok((name, true)),
+            Err(crate::record::CloseError::Pending(_)) => Ok((name, false)),
+            Err(crate::record::CloseError::Failed(why)) => Err(RegistryError::Recording(why)),
+        }
     }
 
     pub fn get(&self, id: &str) -> Option<Arc<Entry>> {
@@ -423,7 +433,7 @@ impl Registry {
         let mut hosted = Hosted::new(id.clone(), scenario)?;
         hosted.panic_at_step = self.failpoints.step_panic_of(&hosted.scenario.name);
         hosted.step_cost_s = probe_step_cost(&hosted);
-        self.admit(hosted.load_cores(), 0.0)?;
+        self.admit(hosted.load_cores(), 0.0, "rates.step_hz")?;
         if let Some(max) = l.max_message_bytes {
             let largest = hosted.info(&self.server_id).encoded_len().max(hosted.state_message().encoded_len());
             if largest > max {
@@ -499,16 +509,21 @@ impl Registry {
     /// Admission by cost: a simulation that would take `cores` (in place of `replacing`, its
     /// own share before a change) fits when no worker is too small for it and the running
     /// ones stay within the budget; else the answer says how much it needs and what is left.
-    fn admit(&self, cores: f64, replacing: f64) -> Result<(), RegistryError> {
+    /// `field` is what the client can lower (a refusal of the simulation on its own is the
+    /// request's fault: 422 naming it; a full budget is the server's state: 503).
+    fn admit(&self, cores: f64, replacing: f64, field: &'static str) -> Result<(), RegistryError> {
         if cores <= 0.0 {
             return Ok(());
         }
         if cores > MAX_CORES_PER_SIMULATION {
-            return Err(RegistryError::Full(format!(
+            return Err(RegistryError::TooHeavy(
+                field,
+                format!(
                 "this simulation alone needs an estimated {cores:.3} cores at its step rate and real-time factor, more \
                  than one scheduler worker can give ({MAX_CORES_PER_SIMULATION}); lower rates.step_hz or \
                  real_time_factor, or use the fast or lockstep clock"
-            )));
+            ),
+            ));
         }
         if !self.limits.max_load.is_finite() {
             // No budget (the default): no need to sum every simulation's share.
@@ -546,8 +561,11 @@ impl Registry {
         entry.publish_event(ev);
         if let Some(rec) = rec {
             let name = rec.name();
-            if let Err(e) = rec.close(CLOSE_TIMEOUT) {
-                tracing::error!(sim = %id, "closing recording {name}: {e}");
+            // A delete answers soon: a file still being written is finished after its backlog.
+            match rec.close(DELETE_CLOSE_WAIT) {
+                Ok(()) => {}
+                Err(e @ crate::record::CloseError::Pending(_)) => tracing::warn!(sim = %id, "{e}"),
+                Err(e) => tracing::error!(sim = %id, "closing recording {name}: {e}"),
             }
         }
         tracing::info!(sim = %id, "deleted");
@@ -572,7 +590,7 @@ impl Registry {
                     // Not counted while paused: admitted again on resume.
                     let would = h.load_cores_at(h.real_time_factor);
                     drop(h);
-                    self.admit(would, 0.0)?;
+                    self.admit(would, 0.0, "real_time_factor")?;
                     h = entry.hosted.lock();
                 }
                 out.events.extend(h.resume(now));
@@ -588,7 +606,7 @@ impl Registry {
                 let (now_cores, new_cores) = (h.load_cores(), h.load_cores_at(rtf));
                 if new_cores > now_cores {
                     drop(h);
-                    self.admit(new_cores, now_cores)?;
+                    self.admit(new_cores, now_cores, "real_time_factor")?;
                     h = entry.hosted.lock();
                 }
                 out.events.push(h.set_real_time_factor(rtf)?);

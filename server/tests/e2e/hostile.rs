@@ -443,8 +443,16 @@ fn heavy_simulations_are_refused_when_they_do_not_fit_and_the_others_stay_on_tim
     v["clock"] = fast["clock"].clone();
     let (s, body) = server.request("POST", "/v1/sims", Some(&v.to_string()));
     assert_eq!(s, 201, "{body}");
-    // A rate change that would not fit is refused the same way.
+    // A rate change that makes one simulation too heavy for any worker is the request's
+    // fault: 422 naming the field, as a create with a step rate no worker can keep.
     let (s, body) =
         server.request("POST", &format!("/v1/sims/{light}/real_time_factor"), Some(r#"{"real_time_factor": 10000}"#));
-    assert_eq!(s, 503, "{body}");
+    assert_eq!(s, 422, "{body}");
+    assert_eq!(body["field"], "real_time_factor", "{body}");
+    assert!(body["detail"].as_str().unwrap().contains("cores"), "{body}");
+    let mut v: serde_json::Value = serde_json::from_str(&heavy_gait(256, 2000)).unwrap();
+    v["real_time_factor"] = json!(100);
+    let (s, body) = server.request("POST", "/v1/sims", Some(&v.to_string()));
+    assert_eq!(s, 422, "{body}");
+    assert_eq!(body["field"], "rates.step_hz", "{body}");
 }
