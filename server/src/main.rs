@@ -144,10 +144,6 @@ fn real_main() -> anyhow::Result<()> {
         }
         Command::Replay { file, rate, looped, start, end, topics, zenoh_connect, zenoh_listen, zenoh_config } => {
             init_logs();
-            let rec = usm_server::session_file::RecordedSession::read(&file)?;
-            if let Some(d) = &rec.truncated {
-                eprintln!("note: {} is cut short ({d}); replaying what is readable", file.display());
-            }
             let zc =
                 usm_server::config::zenoh_config(zenoh_config.as_deref(), zenoh_listen.as_deref(), &zenoh_connect)?;
             let max_message_bytes =
@@ -161,7 +157,10 @@ fn real_main() -> anyhow::Result<()> {
                 topics,
                 max_message_bytes,
             };
-            let replay = usm_server::replay::Replay::start(&session, &rec, opts)?;
+            let replay = usm_server::replay::Replay::start(&session, &file, opts)?;
+            if let Some(d) = &replay.truncated {
+                eprintln!("note: {} is cut short ({d}); replaying what is readable", file.display());
+            }
             out!(
                 "replaying {} as {} (replay id {}): {} messages",
                 file.display(),

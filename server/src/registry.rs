@@ -675,15 +675,13 @@ impl Registry {
         let max_bytes = self.limits.max_replay_file_bytes;
         if file.len() > max_bytes {
             return Err(RegistryError::Limit {
-                what: "size of a recording to replay (a replay holds its messages in memory)",
+                what: "size of a recording to replay (a replay reads the whole file once before it starts)",
                 field: "recording",
                 limit: format!("{max_bytes} bytes, this file {}", file.len()),
             });
         }
-        let rec = crate::session_file::RecordedSession::read(&path)
-            .map_err(|e| RegistryError::Conflict(crate::record::scrub_path(&e.to_string(), &path)))?;
         let opts = crate::replay::ReplayOptions { max_message_bytes: self.limits.max_message_bytes, ..opts };
-        let replay = crate::replay::Replay::start(&self.session, &rec, opts).map_err(|e| match e {
+        let replay = crate::replay::Replay::start(&self.session, &path, opts).map_err(|e| match e {
             crate::replay::ReplayError::TooLarge { limit, .. } => RegistryError::Limit {
                 what: "message size on Zenoh's LowLatency transport, which does not fragment (a \
                        message of this recording on the chosen topics would be larger)",

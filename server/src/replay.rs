@@ -9,6 +9,11 @@
 //! Timing: the recorded log times (simulation time) scaled by the rate; where log time goes
 //! back (a reset in the session) the clock starts again from there. A recording that is not
 //! ours is replayed raw: every channel's bytes as they are, under `.../raw/{topic}`.
+//!
+//! Memory: the file is read from disk as the replay goes, a chunk at a time
+//! ([`Cursor`]); a pass at the start checks what it holds (messages on the chosen topics in
+//! the window, the largest one, the span of a lap), and a seek, a reset or a new lap reads
+//! it again from its start.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -21,7 +26,7 @@ use usm_proto::Message;
 use zenoh::Wait;
 
 use crate::keys;
-use crate::session_file::RecordedSession;
+use crate::session_file::{usm_metadata, Cursor, CursorMessage, SessionFileError};
 
 /// Topics replayed when none are chosen: what live subscribers watch.
 pub const DEFAULT_TOPICS: [&str; 2] = ["state", "events"];
@@ -83,6 +88,9 @@ impl Default for ReplayOptions {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
+    /// The file cannot be read as a recording.
+    #[error(transparent)]
+    File(#[from] SessionFileError),
     /// A replay option out of its range; `field` is the REST request's name of it.
     #[error("{0}")]
     Option(#[from] usm_core::ScenarioError),
@@ -113,18 +121,69 @@ struct Shared {
     wake: Condvar,
 }
 
-/// One outgoing message, prepared: its key and how to make its payload.
-struct Out {
-    key_index: usize,
-    log_ns: u64,
-    kind: OutKind,
-    data: Vec<u8>,
-}
-
+/// How a replayed message's payload is made from the recorded one.
+#[derive(Clone, Copy)]
 enum OutKind {
     State,
     Event,
     Raw,
+}
+
+/// Which recorded messages a replay publishes, and under which of its keys: the same
+/// decision for the first pass over the file and for every lap of the replay.
+struct Selector {
+    /// A usm-sim recording (its keys are mapped), or a foreign file (replayed raw).
+    ours: bool,
+    prefix: String,
+    topics: Vec<String>,
+    start_ns: u64,
+    end_ns: u64,
+    sim_root: String,
+    /// Key of each channel id, once seen (`None`: not replayed).
+    by_channel: HashMap<u16, Option<(usize, OutKind)>>,
+    key_names: Vec<String>,
+}
+
+impl Selector {
+    fn select(&mut self, cursor: &Cursor, m: &CursorMessage) -> Option<(usize, OutKind)> {
+        if m.log_time_ns < self.start_ns || m.log_time_ns > self.end_ns {
+            return None;
+        }
+        if let Some(known) = self.by_channel.get(&m.channel_id) {
+            return *known;
+        }
+        let topic = cursor.channel(m.channel_id).map(|c| c.topic.clone()).unwrap_or_default();
+        let chosen = if self.ours {
+            topic.strip_prefix(&self.prefix).filter(|suffix| self.topics.iter().any(|t| t == suffix)).map(|suffix| {
+                let kind = match suffix {
+                    "state" => OutKind::State,
+                    "events" => OutKind::Event,
+                    _ => OutKind::Raw,
+                };
+                (suffix.to_owned(), kind)
+            })
+        } else {
+            Some((format!("raw/{}", key_safe(&topic)), OutKind::Raw))
+        };
+        let out = chosen.map(|(suffix, kind)| {
+            let key = format!("{}/{suffix}", self.sim_root);
+            let index = self.key_names.iter().position(|k| *k == key).unwrap_or_else(|| {
+                self.key_names.push(key);
+                self.key_names.len() - 1
+            });
+            (index, kind)
+        });
+        self.by_channel.insert(m.channel_id, out);
+        out
+    }
+}
+
+/// What the first pass over the file found among the selected messages.
+struct Scan {
+    messages: usize,
+    largest: usize,
+    first_ns: u64,
+    last_ns: u64,
 }
 
 /// A running replay; dropping it stops it.
@@ -135,6 +194,8 @@ pub struct Replay {
     pub recorded_id: String,
     pub file: String,
     pub messages: usize,
+    /// Why the file's readable part ends early (a crash cut it short), if it does.
+    pub truncated: Option<String>,
     shared: Arc<Shared>,
     thread: Option<JoinHandle<()>>,
 }
@@ -171,19 +232,25 @@ pub fn is_replay_id(sim_id: &str) -> bool {
 }
 
 impl Replay {
-    /// Prepare and start a replay of `rec` on `session`.
-    pub fn start(session: &zenoh::Session, rec: &RecordedSession, opts: ReplayOptions) -> Result<Self, ReplayError> {
+    /// Prepare and start a replay of the recording at `path` on `session`. The file is read
+    /// from disk as the replay goes (a pass first, to check what it holds), never held in
+    /// memory whole.
+    pub fn start(session: &zenoh::Session, path: &std::path::Path, opts: ReplayOptions) -> Result<Self, ReplayError> {
         opts.validate()?;
-        let path = rec.path.display().to_string();
-        let ours = rec.usm_session().is_ok();
-        let recorded_id = rec.sim_id().map_or_else(
-            || {
-                rec.path
-                    .file_stem()
-                    .map_or_else(|| "file".to_owned(), |s| key_safe(&s.to_string_lossy()).replace('/', "_"))
-            },
-            str::to_owned,
-        );
+        let shown = path.display().to_string();
+        // The metadata records come first (the recorder writes them at the start).
+        let mut head = Cursor::open(path)?;
+        let first = head.next_message();
+        if head.metadata.is_empty() && first.is_none() && head.truncated.is_some() {
+            return Err(SessionFileError::Empty { path: shown }.into());
+        }
+        let usm = usm_metadata(&shown, &head.metadata).ok();
+        let ours = usm.is_some();
+        let scenario_json = usm.map(|(json, _)| json.to_owned()).unwrap_or_default();
+        let recorded_id = usm.and_then(|(_, session)| session.get("sim_id").cloned()).unwrap_or_else(|| {
+            path.file_stem().map_or_else(|| "file".to_owned(), |s| key_safe(&s.to_string_lossy()).replace('/', "_"))
+        });
+        drop(head);
         let tag = random_tag();
         let replay_id = format!("replay{tag}");
         let sim_id = format!("{recorded_id}.{replay_id}");
@@ -192,53 +259,44 @@ impl Replay {
         } else {
             opts.topics.clone()
         };
-        let prefix = format!("{}/", keys::sim_root(&recorded_id));
-        let (start_ns, end_ns) = (opts.start_s.map_or(0, ns_of), opts.end_s.map_or(u64::MAX, ns_of));
-        let mut key_names: Vec<String> = Vec::new();
-        let mut key_of: HashMap<String, usize> = HashMap::new();
-        let mut outs = Vec::new();
-        for m in &rec.messages {
-            if m.log_time_ns < start_ns || m.log_time_ns > end_ns {
-                continue;
-            }
-            let (suffix, kind) = if ours {
-                let Some(suffix) = m.topic.strip_prefix(&prefix) else { continue };
-                if !topics.iter().any(|t| t == suffix) {
-                    continue;
+        let mut selector = Selector {
+            ours,
+            prefix: format!("{}/", keys::sim_root(&recorded_id)),
+            topics: topics.clone(),
+            start_ns: opts.start_s.map_or(0, ns_of),
+            end_ns: opts.end_s.map_or(u64::MAX, ns_of),
+            sim_root: keys::sim_root(&sim_id),
+            by_channel: HashMap::new(),
+            key_names: Vec::new(),
+        };
+        let mut scan = Scan { messages: 0, largest: 0, first_ns: 0, last_ns: 0 };
+        let mut cursor = Cursor::open(path)?;
+        while let Some(m) = cursor.next_message() {
+            if selector.select(&cursor, &m).is_some() {
+                if scan.messages == 0 {
+                    scan.first_ns = m.log_time_ns;
                 }
-                let kind = match suffix {
-                    "state" => OutKind::State,
-                    "events" => OutKind::Event,
-                    _ => OutKind::Raw,
-                };
-                (suffix.to_owned(), kind)
-            } else {
-                (format!("raw/{}", key_safe(&m.topic)), OutKind::Raw)
-            };
-            let key = format!("{}/{suffix}", keys::sim_root(&sim_id));
-            let n = key_names.len();
-            let key_index = *key_of.entry(key.clone()).or_insert(n);
-            if key_index == n {
-                key_names.push(key);
+                scan.last_ns = m.log_time_ns;
+                scan.messages += 1;
+                scan.largest = scan.largest.max(m.data.len());
             }
-            outs.push(Out { key_index, log_ns: m.log_time_ns, kind, data: m.data.clone() });
         }
         if let Some(limit) = opts.max_message_bytes {
             // A replayed state also carries its replay id.
-            let bytes = outs.iter().map(|o| o.data.len() + replay_id.len() + 8).max().unwrap_or(0);
+            let bytes = if scan.messages > 0 { scan.largest + replay_id.len() + 8 } else { 0 };
             if bytes > limit {
-                return Err(ReplayError::TooLarge { path, bytes, limit });
+                return Err(ReplayError::TooLarge { path: shown, bytes, limit });
             }
         }
-        if outs.is_empty() {
+        if scan.messages == 0 {
             return Err(ReplayError::Nothing {
-                path,
+                path: shown,
                 why: format!("no message on the topics {topics:?} in the chosen time window"),
             });
         }
         // A loop whose messages all have one log time would republish them as fast as the
         // machine allows: a lap lasts at least the window's span, and that must not be zero.
-        let lap_ns = lap_ns(&outs);
+        let lap_ns = lap_ns(&scan);
         if opts.looped && lap_ns == 0 {
             return Err(ReplayError::Option(usm_core::ScenarioError::Invalid {
                 field: "loop".into(),
@@ -247,6 +305,9 @@ impl Replay {
                     .into(),
             }));
         }
+        let key_names = selector.key_names.clone();
+        let path = path.to_owned();
+        let truncated = cursor.truncated.take();
         let bus = |e: zenoh::Error| ReplayError::Bus(e.to_string());
         let mut publishers = Vec::new();
         for k in &key_names {
@@ -269,7 +330,6 @@ impl Replay {
         let info = {
             let shared = shared.clone();
             let (sim_id, replay_id, recorded_id) = (sim_id.clone(), replay_id.clone(), recorded_id.clone());
-            let scenario_json = rec.usm_session().map(|(j, _)| j.to_owned()).unwrap_or_default();
             move || {
                 let c = shared.ctl.lock();
                 let status = if c.finished {
@@ -324,7 +384,7 @@ impl Replay {
             })
             .wait()
             .map_err(bus)?;
-        let messages = outs.len();
+        let messages = scan.messages;
         let t = shared.clone();
         let (sid, rid) = (sim_id.clone(), replay_id.clone());
         let looped = opts.looped;
@@ -333,10 +393,10 @@ impl Replay {
             .spawn(move || {
                 // The declarations live as long as the replay runs.
                 let _keep = (token, info_q, control_q);
-                run(&t, &outs, &publishers, &sid, &rid, looped.then_some(lap_ns));
+                run(&t, &path, selector, &publishers, &sid, &rid, looped.then_some(lap_ns));
             })
             .map_err(|e| ReplayError::Bus(e.to_string()))?;
-        Ok(Self { replay_id, sim_id, recorded_id, file: path, messages, shared, thread: Some(thread) })
+        Ok(Self { replay_id, sim_id, recorded_id, file: shown, messages, truncated, shared, thread: Some(thread) })
     }
 
     pub fn is_finished(&self) -> bool {
@@ -405,39 +465,55 @@ fn control(s: &Shared, payload: &[u8]) -> Result<(), String> {
 
 /// How long one lap of a looped replay lasts in log time: the messages' span plus their mean
 /// gap (so that the last and the first message of two laps are as far apart as the others).
-fn lap_ns(outs: &[Out]) -> u64 {
-    let (Some(first), Some(last)) = (outs.first(), outs.last()) else { return 0 };
-    let span = last.log_ns.saturating_sub(first.log_ns);
-    let gaps = u64::try_from(outs.len().saturating_sub(1)).unwrap_or(u64::MAX).max(1);
+fn lap_ns(scan: &Scan) -> u64 {
+    if scan.messages == 0 {
+        return 0;
+    }
+    let span = scan.last_ns.saturating_sub(scan.first_ns);
+    let gaps = u64::try_from(scan.messages.saturating_sub(1)).unwrap_or(u64::MAX).max(1);
     span.saturating_add(span / gaps)
 }
 
+/// The replay's thread: reads the file as it publishes; a seek, a reset or a new lap opens it
+/// again at its start.
 fn run(
     s: &Shared,
-    outs: &[Out],
+    path: &std::path::Path,
+    mut selector: Selector,
     publishers: &[zenoh::pubsub::Publisher<'static>],
     sim_id: &str,
     replay_id: &str,
     lap_ns: Option<u64>,
 ) {
-    let mut i = 0usize;
+    let mut cursor: Option<Cursor> = None;
+    // The next selected message, read and not yet published.
+    let mut pending: Option<(CursorMessage, usize, OutKind)> = None;
+    let mut at_end = false;
+    // Skip messages before this log time (a seek).
+    let mut skip_to_ns = 0u64;
     // (wall instant, log time) that the pacing is measured from.
     let mut base: Option<(Instant, u64)> = None;
     // When the current lap of a loop started (wall time), for its minimum length.
     let mut lap_started = Instant::now();
+    let rewind = |cursor: &mut Option<Cursor>, pending: &mut Option<_>, at_end: &mut bool| {
+        *cursor = None;
+        *pending = None;
+        *at_end = false;
+    };
     loop {
         let mut c = s.ctl.lock();
         if c.stop {
             return;
         }
         if let Some(t) = c.seek_s.take() {
-            let ns = (t * 1e9) as u64;
-            i = outs.iter().position(|o| o.log_ns >= ns).unwrap_or(outs.len());
+            rewind(&mut cursor, &mut pending, &mut at_end);
+            skip_to_ns = (t * 1e9) as u64;
             base = None;
             c.finished = false;
         }
         if std::mem::take(&mut c.restart) {
-            i = 0;
+            rewind(&mut cursor, &mut pending, &mut at_end);
+            skip_to_ns = 0;
             base = None;
             c.finished = false;
         }
@@ -446,7 +522,37 @@ fn run(
             s.wake.wait_for(&mut c, Duration::from_millis(200));
             continue;
         }
-        if i >= outs.len() {
+        if pending.is_none() && !at_end {
+            // Reading happens without the control lock.
+            drop(c);
+            if cursor.is_none() {
+                match Cursor::open(path) {
+                    Ok(cur) => cursor = Some(cur),
+                    Err(e) => {
+                        tracing::warn!("replay {sim_id}: {e}");
+                        at_end = true;
+                    }
+                }
+            }
+            if let Some(cur) = cursor.as_mut() {
+                loop {
+                    let Some(m) = cur.next_message() else {
+                        at_end = true;
+                        break;
+                    };
+                    if m.log_time_ns < skip_to_ns {
+                        continue;
+                    }
+                    if let Some((key_index, kind)) = selector.select(cur, &m) {
+                        pending = Some((m, key_index, kind));
+                        break;
+                    }
+                }
+            }
+            continue;
+        }
+        let Some((o, key_index, kind)) = pending.take() else {
+            // The end of the file.
             if let Some(lap_ns) = lap_ns {
                 // The next lap starts a whole lap (span plus one mean gap) after this one.
                 let next_lap = lap_started + crate::hosted::seconds(lap_ns as f64 * 1e-9 / c.rate);
@@ -455,7 +561,8 @@ fn run(
                     continue;
                 }
                 lap_started = Instant::now();
-                i = 0;
+                rewind(&mut cursor, &mut pending, &mut at_end);
+                skip_to_ns = 0;
                 base = None;
                 continue;
             }
@@ -464,29 +571,28 @@ fn run(
             // Stay answerable (info says finished) until stopped, resumed by a seek or reset.
             s.wake.wait_for(&mut c, Duration::from_millis(200));
             continue;
-        }
-        let o = &outs[i];
+        };
         let rate = c.rate;
         let (t0, log0) = match base {
-            Some((t0, log0)) if o.log_ns >= log0 => (t0, log0),
+            Some((t0, log0)) if o.log_time_ns >= log0 => (t0, log0),
             // First message, after a pause/seek, or log time went back (a reset): restart here.
             _ => {
-                let b = (Instant::now(), o.log_ns);
+                let b = (Instant::now(), o.log_time_ns);
                 base = Some(b);
                 b
             }
         };
-        let due = t0 + crate::hosted::seconds((o.log_ns - log0) as f64 * 1e-9 / rate);
-        let now = Instant::now();
-        if due > now {
+        let due = t0 + crate::hosted::seconds((o.log_time_ns - log0) as f64 * 1e-9 / rate);
+        if due > Instant::now() {
             // Woken early by a control request: re-evaluate.
+            pending = Some((o, key_index, kind));
             s.wake.wait_until(&mut c, due);
             continue;
         }
-        c.position_s = o.log_ns as f64 * 1e-9;
+        c.position_s = o.log_time_ns as f64 * 1e-9;
         c.published += 1;
         drop(c);
-        let payload = match o.kind {
+        let payload = match kind {
             OutKind::State => match v1::State::decode(o.data.as_slice()) {
                 Ok(mut st) => {
                     st.sim_id = sim_id.to_owned();
@@ -495,22 +601,21 @@ fn run(
                     st.publish_time_ns = i64::try_from(crate::record::wall_ns()).unwrap_or(i64::MAX);
                     st.encode_to_vec()
                 }
-                Err(_) => o.data.clone(),
+                Err(_) => o.data,
             },
             OutKind::Event => match v1::Event::decode(o.data.as_slice()) {
                 Ok(mut ev) => {
                     ev.sim_id = sim_id.to_owned();
                     ev.encode_to_vec()
                 }
-                Err(_) => o.data.clone(),
+                Err(_) => o.data,
             },
-            OutKind::Raw => o.data.clone(),
+            OutKind::Raw => o.data,
         };
-        if let Some(p) = publishers.get(o.key_index) {
+        if let Some(p) = publishers.get(key_index) {
             if let Err(e) = p.put(payload).wait() {
                 tracing::warn!("replay {sim_id}: publishing: {e}");
             }
         }
-        i += 1;
     }
 }

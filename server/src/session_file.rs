@@ -42,6 +42,191 @@ const MIN_RECORD_LIMIT: usize = 64 << 20;
 /// The longest record read from any file.
 const MAX_RECORD_BYTES: usize = 1 << 30;
 
+/// A channel of a file: its topic, schema and encoding.
+#[derive(Debug, Clone)]
+pub struct ChannelInfo {
+    pub topic: String,
+    pub schema_id: u16,
+    pub encoding: String,
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// A schema of a file, with its bytes (`usmd recover` writes them again).
+#[derive(Debug, Clone)]
+pub struct SchemaInfo {
+    pub name: String,
+    pub encoding: String,
+    pub data: Vec<u8>,
+}
+
+/// One message as the cursor reads it.
+#[derive(Debug, Clone)]
+pub struct CursorMessage {
+    pub channel_id: u16,
+    pub sequence: u32,
+    pub log_time_ns: u64,
+    pub publish_time_ns: u64,
+    pub data: Vec<u8>,
+}
+
+/// A session file read one record at a time from disk, in memory that does not grow with the
+/// file (a chunk at a time). Every length field is untrusted (a damaged or crafted one claims
+/// exabytes): the sans-io reader has a record length limit, where the crate's
+/// `MessageStream` allocated what a length said and the process aborted (found by the
+/// mutated-recordings test). A file cut short ends the messages early (see `truncated`).
+pub struct Cursor {
+    path: String,
+    src: std::io::BufReader<std::fs::File>,
+    reader: mcap::sans_io::linear_reader::LinearReader,
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    pub schemas: BTreeMap<u16, SchemaInfo>,
+    pub channels: BTreeMap<u16, ChannelInfo>,
+    /// Why reading stopped before the end of a complete file.
+    pub truncated: Option<String>,
+    done: bool,
+}
+
+impl std::fmt::Debug for Cursor {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Cursor").field("path", &self.path).field("done", &self.done).finish_non_exhaustive()
+    }
+}
+
+impl Cursor {
+    /// Open a file at its start; refuses what is not MCAP.
+    pub fn open(path: &Path) -> Result<Self, SessionFileError> {
+        use std::io::Read as _;
+        let p = path.display().to_string();
+        let io = |source| SessionFileError::Io { path: p.clone(), source };
+        let mut file = std::fs::File::open(path).map_err(io)?;
+        let len = usize::try_from(file.metadata().map_err(io)?.len()).unwrap_or(usize::MAX);
+        let mut head = Vec::with_capacity(MAGIC.len());
+        (&mut file).take(MAGIC.len() as u64).read_to_end(&mut head).map_err(io)?;
+        if head.as_slice() != MAGIC {
+            if head.len() < MAGIC.len() && MAGIC.starts_with(&head) && !head.is_empty() {
+                return Err(SessionFileError::Empty { path: p });
+            }
+            return Err(SessionFileError::NotMcap { path: p });
+        }
+        use std::io::Seek as _;
+        file.seek(std::io::SeekFrom::Start(0)).map_err(io)?;
+        use mcap::sans_io::linear_reader::{LinearReader, LinearReaderOptions};
+        let limit = len.clamp(MIN_RECORD_LIMIT, MAX_RECORD_BYTES);
+        let reader = LinearReader::new_with_options(
+            LinearReaderOptions::default().with_skip_end_magic(true).with_record_length_limit(limit),
+        );
+        Ok(Self {
+            path: p,
+            src: std::io::BufReader::with_capacity(256 << 10, file),
+            reader,
+            metadata: BTreeMap::new(),
+            schemas: BTreeMap::new(),
+            channels: BTreeMap::new(),
+            truncated: None,
+            done: false,
+        })
+    }
+
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// The next message of the data section; `None` at its end or at damage.
+    pub fn next_message(&mut self) -> Option<CursorMessage> {
+        use mcap::sans_io::linear_reader::LinearReadEvent;
+        use std::io::Read as _;
+        while !self.done {
+            let Some(event) = self.reader.next_event() else {
+                self.done = true;
+                break;
+            };
+            let record = match event {
+                Ok(LinearReadEvent::ReadRequest(n)) => {
+                    let buf = self.reader.insert(n);
+                    match self.src.read(buf) {
+                        Ok(read) => self.reader.notify_read(read),
+                        Err(e) => {
+                            self.truncated = Some(e.to_string());
+                            self.done = true;
+                        }
+                    }
+                    continue;
+                }
+                Ok(LinearReadEvent::Record { data, opcode }) => mcap::parse_record(opcode, data),
+                Err(e) => Err(e),
+            };
+            match record {
+                Ok(mcap::records::Record::Metadata(m)) => {
+                    self.metadata.insert(m.name, m.metadata);
+                }
+                Ok(mcap::records::Record::Schema { header, data }) => {
+                    let info = SchemaInfo { name: header.name, encoding: header.encoding, data: data.into_owned() };
+                    self.schemas.insert(header.id, info);
+                }
+                Ok(mcap::records::Record::Channel(c)) => {
+                    let info = ChannelInfo {
+                        topic: c.topic,
+                        schema_id: c.schema_id,
+                        encoding: c.message_encoding,
+                        metadata: c.metadata,
+                    };
+                    self.channels.insert(c.id, info);
+                }
+                Ok(mcap::records::Record::Message { header, data }) => {
+                    if !self.channels.contains_key(&header.channel_id) {
+                        self.truncated = Some(format!("a message of unknown channel {}", header.channel_id));
+                        self.done = true;
+                        break;
+                    }
+                    return Some(CursorMessage {
+                        channel_id: header.channel_id,
+                        sequence: header.sequence,
+                        log_time_ns: header.log_time,
+                        publish_time_ns: header.publish_time,
+                        data: data.into_owned(),
+                    });
+                }
+                // The summary repeats schemas and channels; the data section ends here.
+                Ok(mcap::records::Record::DataEnd(_)) => self.done = true,
+                Ok(_) => {}
+                Err(e) => {
+                    self.truncated = Some(e.to_string());
+                    self.done = true;
+                }
+            }
+        }
+        None
+    }
+
+    /// The channel of a message the cursor returned (always known).
+    pub fn channel(&self, id: u16) -> Option<&ChannelInfo> {
+        self.channels.get(&id)
+    }
+
+    pub fn schema_name(&self, id: u16) -> &str {
+        self.schemas.get(&id).map_or("", |s| s.name.as_str())
+    }
+}
+
+/// The scenario JSON and session facts in a file's metadata, or why it is not a usm-sim
+/// recording of this format.
+pub fn usm_metadata<'a>(
+    path: &str,
+    metadata: &'a BTreeMap<String, BTreeMap<String, String>>,
+) -> Result<(&'a str, &'a BTreeMap<String, String>), SessionFileError> {
+    let foreign = |reason: &str| SessionFileError::Foreign { path: path.to_owned(), reason: reason.to_owned() };
+    let session = metadata.get(SESSION_METADATA).ok_or_else(|| foreign("no usm.session metadata record"))?;
+    let format = session.get("format").map_or("", String::as_str);
+    if format != FORMAT {
+        return Err(SessionFileError::Format { path: path.to_owned(), found: format.to_owned() });
+    }
+    let json = metadata
+        .get(SCENARIO_METADATA)
+        .and_then(|m| m.get("json"))
+        .ok_or_else(|| foreign("no usm.scenario metadata record"))?;
+    Ok((json, session))
+}
+
 /// A session file read into memory.
 #[derive(Debug, Clone)]
 pub struct RecordedSession {
@@ -55,99 +240,34 @@ pub struct RecordedSession {
 impl RecordedSession {
     /// Read a file; a file cut short keeps everything before the damage (see `truncated`).
     pub fn read(path: &Path) -> Result<Self, SessionFileError> {
-        let p = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|source| SessionFileError::Io { path: p.clone(), source })?;
-        if bytes.len() < MAGIC.len() || &bytes[..MAGIC.len()] != MAGIC {
-            if bytes.len() < MAGIC.len() && MAGIC.starts_with(&bytes) && !bytes.is_empty() {
-                return Err(SessionFileError::Empty { path: p });
-            }
-            return Err(SessionFileError::NotMcap { path: p });
-        }
-        // One pass with the sans-io reader and a record length limit: every length field of
-        // a file is untrusted (a damaged or crafted one claims exabytes), and the crate's
-        // `MessageStream` has no limit inside chunks: it allocated what a length said, and
-        // the process aborted (found by the mutated-recordings test).
-        use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
-        let limit = bytes.len().clamp(MIN_RECORD_LIMIT, MAX_RECORD_BYTES);
-        let mut reader = LinearReader::new_with_options(
-            LinearReaderOptions::default().with_skip_end_magic(true).with_record_length_limit(limit),
-        );
-        let mut metadata = BTreeMap::new();
-        let mut truncated = None;
+        let mut cursor = Cursor::open(path)?;
         let mut messages = Vec::new();
-        let mut schemas: BTreeMap<u16, String> = BTreeMap::new();
-        let mut channels: BTreeMap<u16, (String, u16, String)> = BTreeMap::new();
-        let mut fed = 0usize;
-        while let Some(event) = reader.next_event() {
-            let record = match event {
-                Ok(LinearReadEvent::ReadRequest(n)) => {
-                    let n = n.min(bytes.len() - fed);
-                    reader.insert(n).copy_from_slice(&bytes[fed..fed + n]);
-                    reader.notify_read(n);
-                    fed += n;
-                    continue;
-                }
-                Ok(LinearReadEvent::Record { data, opcode }) => mcap::parse_record(opcode, data),
-                Err(e) => Err(e),
-            };
-            match record {
-                Ok(mcap::records::Record::Metadata(m)) => {
-                    metadata.insert(m.name, m.metadata);
-                }
-                Ok(mcap::records::Record::Schema { header, .. }) => {
-                    schemas.insert(header.id, header.name);
-                }
-                Ok(mcap::records::Record::Channel(c)) => {
-                    channels.insert(c.id, (c.topic, c.schema_id, c.message_encoding));
-                }
-                Ok(mcap::records::Record::Message { header, data }) => {
-                    let Some((topic, schema_id, encoding)) = channels.get(&header.channel_id) else {
-                        truncated = Some(format!("a message of unknown channel {}", header.channel_id));
-                        break;
-                    };
-                    messages.push(RecordedMessage {
-                        topic: topic.clone(),
-                        schema: schemas.get(schema_id).cloned().unwrap_or_default(),
-                        encoding: encoding.clone(),
-                        log_time_ns: header.log_time,
-                        publish_time_ns: header.publish_time,
-                        data: data.into_owned(),
-                    });
-                }
-                // The summary repeats schemas and channels; the data section ends here.
-                Ok(mcap::records::Record::DataEnd(_)) => break,
-                Ok(_) => {}
-                Err(e) => {
-                    truncated = Some(e.to_string());
-                    break;
-                }
-            }
+        while let Some(m) = cursor.next_message() {
+            let Some(channel) = cursor.channel(m.channel_id) else { continue };
+            messages.push(RecordedMessage {
+                topic: channel.topic.clone(),
+                schema: cursor.schema_name(channel.schema_id).to_owned(),
+                encoding: channel.encoding.clone(),
+                log_time_ns: m.log_time_ns,
+                publish_time_ns: m.publish_time_ns,
+                data: m.data,
+            });
         }
-        if metadata.is_empty() && messages.is_empty() && truncated.is_some() {
-            return Err(SessionFileError::Empty { path: p });
+        if cursor.metadata.is_empty() && messages.is_empty() && cursor.truncated.is_some() {
+            return Err(SessionFileError::Empty { path: cursor.path });
         }
-        Ok(Self { path: path.to_owned(), metadata, messages, truncated })
+        Ok(Self { path: path.to_owned(), metadata: cursor.metadata, messages, truncated: cursor.truncated })
     }
 
     /// The scenario JSON and session facts of a usm-sim recording, or why this file is
     /// not one (foreign MCAP files can still be replayed raw).
     pub fn usm_session(&self) -> Result<(&str, &BTreeMap<String, String>), SessionFileError> {
         let path = self.path.display().to_string();
-        let foreign = |reason: &str| SessionFileError::Foreign { path: path.clone(), reason: reason.to_owned() };
-        let session = self.metadata.get(SESSION_METADATA).ok_or_else(|| foreign("no usm.session metadata record"))?;
-        let format = session.get("format").map_or("", String::as_str);
-        if format != FORMAT {
-            return Err(SessionFileError::Format { path, found: format.to_owned() });
-        }
-        let json = self
-            .metadata
-            .get(SCENARIO_METADATA)
-            .and_then(|m| m.get("json"))
-            .ok_or_else(|| foreign("no usm.scenario metadata record"))?;
+        let found = usm_metadata(&path, &self.metadata)?;
         if !self.messages.iter().any(|m| m.schema.starts_with("usm.v1.")) && !self.messages.is_empty() {
-            return Err(foreign("no channel with a usm.v1 schema"));
+            return Err(SessionFileError::Foreign { path, reason: "no channel with a usm.v1 schema".to_owned() });
         }
-        Ok((json, session))
+        Ok(found)
     }
 
     /// The recorded simulation id.
@@ -164,11 +284,17 @@ pub struct Recovered {
     pub damage: Option<String>,
 }
 
-/// Rewrite a session file (complete, or cut short by a crash) into a complete, indexed one.
+/// Rewrite a session file (complete, or cut short by a crash) into a complete, indexed one,
+/// reading it a record at a time.
 pub fn recover(input: &Path, output: &Path) -> Result<Recovered, SessionFileError> {
-    let session = RecordedSession::read(input)?;
+    let mut cursor = Cursor::open(input)?;
     let out = output.display().to_string();
     let mc = |source| SessionFileError::Mcap { path: out.clone(), source };
+    // The first message or the end: the metadata records come before the messages.
+    let first = cursor.next_message();
+    if cursor.metadata.is_empty() && first.is_none() && cursor.truncated.is_some() {
+        return Err(SessionFileError::Empty { path: cursor.path().to_owned() });
+    }
     let file = std::fs::File::create(output).map_err(|source| SessionFileError::Io { path: out.clone(), source })?;
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
@@ -176,41 +302,45 @@ pub fn recover(input: &Path, output: &Path) -> Result<Recovered, SessionFileErro
         .profile("")
         .create(std::io::BufWriter::new(file))
         .map_err(mc)?;
-    // The schemas come from the file itself: read them again with their bytes.
-    let bytes =
-        std::fs::read(input).map_err(|source| SessionFileError::Io { path: input.display().to_string(), source })?;
-    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
+    let mut written_metadata = std::collections::BTreeSet::new();
     let mut channel_ids: BTreeMap<u16, u16> = BTreeMap::new();
     let mut count = 0usize;
-    for (name, pairs) in &session.metadata {
-        w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: pairs.clone() }).map_err(mc)?;
-    }
-    let stream = mcap::MessageStream::new_with_options(&bytes, options).map_err(mc)?;
-    for m in stream {
-        let Ok(m) = m else { break };
-        let id = match channel_ids.get(&m.channel.id) {
+    let mut next = first;
+    while let Some(m) = next {
+        for (name, pairs) in &cursor.metadata {
+            if written_metadata.insert(name.clone()) {
+                w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: pairs.clone() })
+                    .map_err(mc)?;
+            }
+        }
+        let id = match channel_ids.get(&m.channel_id) {
             Some(id) => *id,
             None => {
-                let schema = match &m.channel.schema {
+                let Some(channel) = cursor.channel(m.channel_id).cloned() else { break };
+                let schema = match cursor.schemas.get(&channel.schema_id) {
                     Some(s) => w.add_schema(&s.name, &s.encoding, &s.data).map_err(mc)?,
                     None => 0,
                 };
-                let id = w
-                    .add_channel(schema, &m.channel.topic, &m.channel.message_encoding, &m.channel.metadata)
-                    .map_err(mc)?;
-                channel_ids.insert(m.channel.id, id);
+                let id = w.add_channel(schema, &channel.topic, &channel.encoding, &channel.metadata).map_err(mc)?;
+                channel_ids.insert(m.channel_id, id);
                 id
             }
         };
         let header = mcap::records::MessageHeader {
             channel_id: id,
             sequence: m.sequence,
-            log_time: m.log_time,
-            publish_time: m.publish_time,
+            log_time: m.log_time_ns,
+            publish_time: m.publish_time_ns,
         };
         w.write_to_known_channel(&header, &m.data).map_err(mc)?;
         count += 1;
+        next = cursor.next_message();
+    }
+    for (name, pairs) in &cursor.metadata {
+        if written_metadata.insert(name.clone()) {
+            w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: pairs.clone() }).map_err(mc)?;
+        }
     }
     w.finish().map_err(mc)?;
-    Ok(Recovered { messages: count, damage: session.truncated })
+    Ok(Recovered { messages: count, damage: cursor.truncated })
 }

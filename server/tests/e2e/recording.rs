@@ -783,3 +783,62 @@ fn kill_9_under_load_loses_at_most_a_second_of_each_recording() {
         assert_eq!(topics(&fixed).values().sum::<u64>() as usize, rec.messages.len());
     }
 }
+
+fn rss_kb(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap()
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:").map(|v| v.trim().trim_end_matches(" kB").parse::<u64>().unwrap()))
+        .unwrap()
+}
+
+/// Issue 16: a replay read its whole recording into memory, twice over (the file, then its
+/// messages), so a few replays of large files took the server's memory. It now reads the file
+/// as it goes: a 100 MB recording replays in a few megabytes.
+#[test]
+fn a_replay_reads_its_file_as_it_goes_in_memory_that_does_not_grow_with_it() {
+    let dir = scratch("stream");
+    let file = dir.join("stream.mcap");
+    let messages = 200_000u64;
+    {
+        let mut w = mcap::WriteOptions::new()
+            .compression(None)
+            .create(std::io::BufWriter::new(std::fs::File::create(&file).unwrap()))
+            .unwrap();
+        let ch = w.add_channel(0, "/blob", "octet-stream", &Default::default()).unwrap();
+        let mut blob = vec![0u8; 512];
+        for k in 0..messages {
+            for (i, b) in blob.iter_mut().enumerate() {
+                *b = (i as u64 ^ k).wrapping_mul(2654435761) as u8;
+            }
+            // 1 ms apart: 200 s of log time.
+            let header =
+                mcap::records::MessageHeader { channel_id: ch, sequence: 0, log_time: k * 1_000_000, publish_time: 0 };
+            w.write_to_known_channel(&header, &blob).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let size = std::fs::metadata(&file).unwrap().len();
+    assert!(size > 100_000_000, "{size}");
+    let server = Server::start("stream", &["--record-dir", dir.to_str().unwrap()]);
+    let before = rss_kb(server.child.id());
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "stream.mcap", "rate": 100}"#));
+    assert_eq!(s, 201, "{v}");
+    assert_eq!(v["messages"], messages, "{v}");
+    let id = v["id"].as_str().unwrap().to_owned();
+    let mut peak = rss_kb(server.child.id());
+    let t0 = Instant::now();
+    loop {
+        peak = peak.max(rss_kb(server.child.id()));
+        let (_, r) = server.request("GET", &format!("/v1/replays/{id}"), None);
+        if r["finished"] == true || t0.elapsed() > Duration::from_secs(30) {
+            assert_eq!(r["published"], messages, "{r}");
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let grown_mb = peak.saturating_sub(before) / 1024;
+    assert!(grown_mb < 40, "usmd grew by {grown_mb} MB replaying a {} MB file", size / 1_000_000);
+    let (s, _) = server.request("DELETE", &format!("/v1/replays/{id}"), None);
+    assert_eq!(s, 204);
+}
