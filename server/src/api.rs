@@ -94,7 +94,9 @@ impl From<RegistryError> for Problem {
             RegistryError::TooHeavy(field, _) => {
                 Problem::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string()).field(field)
             }
-            RegistryError::Full(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
+            RegistryError::Full(_) | RegistryError::Busy(_) => {
+                Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string())
+            }
             RegistryError::Bus(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
             // The disk or the recorder failed: the server's problem, not the request's.
             RegistryError::Recording(_) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
@@ -484,8 +486,7 @@ async fn create_sim(State(st): State<ApiState>, body: Body) -> Response {
     let reg = st.registry.clone();
     let text = text.to_owned();
     // Declaring Zenoh resources blocks briefly: keep it off the async workers.
-    let result =
-        tokio::task::spawn_blocking(move || reg.create(&text).map(|e| e.hosted.lock().summary(&reg.server_id))).await;
+    let result = tokio::task::spawn_blocking(move || reg.create(&text).map(|e| e.summary_view())).await;
     match result {
         Ok(Ok(info)) => {
             let v = view(info);
@@ -500,14 +501,14 @@ async fn create_sim(State(st): State<ApiState>, body: Body) -> Response {
 #[utoipa::path(get, path = "/v1/sims", responses((status = 200, body = SimList)))]
 async fn list_sims(State(st): State<ApiState>) -> Json<SimList> {
     let reg = &st.registry;
-    let sims = reg.list().iter().map(|e| view(e.hosted.lock().summary(&reg.server_id))).collect();
+    let sims = reg.list().iter().map(|e| view(e.summary_view())).collect();
     Json(SimList { server_id: reg.server_id.clone(), sims })
 }
 
 #[utoipa::path(get, path = "/v1/sims/{id}", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, description = "no such simulation")))]
 async fn get_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     match st.registry.get(&id) {
-        Some(e) => Json(view(e.hosted.lock().summary(&st.registry.server_id))).into_response(),
+        Some(e) => Json(view(e.summary_view())).into_response(),
         None => Problem::from(RegistryError::NotFound(id)).into_response(),
     }
 }
@@ -592,7 +593,7 @@ async fn step_sim(
         Ok(Err(_)) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, "the server is shutting down").into_response(),
         Err(_) => match st.registry.get(&id) {
             Some(e) => {
-                let v = view(e.hosted.lock().summary(&st.registry.server_id));
+                let v = view(e.summary_view());
                 (StatusCode::ACCEPTED, [(header::LOCATION, format!("/v1/sims/{id}"))], Json(v)).into_response()
             }
             None => Problem::from(RegistryError::NotFound(id)).into_response(),
@@ -648,7 +649,12 @@ fn bad_name(field: &str, why: String) -> Response {
 }
 
 fn open_recordings(reg: &Registry) -> std::collections::BTreeSet<String> {
-    reg.list().iter().filter_map(|e| e.hosted.lock().recording().map(crate::record::Recording::name)).collect()
+    reg.list()
+        .iter()
+        .filter_map(|e| {
+            e.hosted.try_lock_for(crate::registry::VIEW_LOCK_WAIT)?.recording().map(crate::record::Recording::name)
+        })
+        .collect()
 }
 
 #[utoipa::path(get, path = "/v1/recordings", responses((status = 200, body = RecordingList)))]
@@ -952,9 +958,10 @@ async fn metrics(State(st): State<ApiState>) -> Response {
     let rows: Vec<Row> = reg
         .list()
         .iter()
-        .map(|e| {
-            let h = e.hosted.lock();
-            Row {
+        .filter_map(|e| {
+            // A simulation inside a step that does not return has no row until it does.
+            let h = e.hosted.try_lock_for(crate::registry::VIEW_LOCK_WAIT)?;
+            Some(Row {
                 sim: e.id.clone(),
                 steps: h.steps_taken,
                 rtf_since_start: h.rtf.since_start(),
@@ -962,7 +969,7 @@ async fn metrics(State(st): State<ApiState>) -> Response {
                 late_steps: h.late_steps,
                 commands_rejected: h.commands_rejected,
                 sim_time_s: h.sim().time_s(),
-            }
+            })
         })
         .collect();
     let series: [Series; 6] = [
@@ -1017,6 +1024,11 @@ async fn metrics(State(st): State<ApiState>) -> Response {
             "usm_worker_restarts_total",
             "Scheduler workers restarted after a panic outside a step.",
             crate::scheduler::worker_restarts(),
+        ),
+        (
+            "usm_worker_replacements_total",
+            "Scheduler worker threads replaced after staying inside one step for 2 s (a new thread took over their queue).",
+            crate::scheduler::worker_replacements(),
         ),
         (
             "usm_recording_failures_total",

@@ -69,7 +69,10 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
                     {
                         // Queued under the lock: a step of a worker cannot slip its state
                         // in between the command and what the command produced.
-                        let mut h = entry.hosted.lock();
+                        let Some(mut h) = entry.hosted.try_lock_for(crate::registry::COMMAND_LOCK_WAIT) else {
+                            tracing::warn!(sim = %entry.id, "command dropped: the simulation is inside a step that has not returned");
+                            return;
+                        };
                         let out = h.command(kind, &payload, &key).unwrap_or_else(|ev| StepOutput {
                             state: None,
                             events: vec![ev],
@@ -80,7 +83,7 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
                 }
                 (Some(entry), None) => {
                     let ev = {
-                        let mut h = entry.hosted.lock();
+                        let Some(mut h) = entry.hosted.try_lock_for(crate::registry::COMMAND_LOCK_WAIT) else { return };
                         h.commands_rejected += 1;
                         h.event(
                             EventKind::CommandRejected,
@@ -108,7 +111,16 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
             let Some((sim_id, _)) = keys::parse_sim_key(&key) else { return };
             match r.get(sim_id) {
                 Some(entry) => {
-                    let info = entry.hosted.lock().info(&r.server_id);
+                    let Some(h) = entry.hosted.try_lock_for(crate::registry::LOCK_WAIT) else {
+                        let _ = query
+                            .reply_err(format!(
+                                "simulation {sim_id} is inside a step that has not returned; try again later"
+                            ))
+                            .wait();
+                        return;
+                    };
+                    let info = h.info(&r.server_id);
+                    drop(h);
                     if let Err(e) = query.reply(key.clone(), info.encode_to_vec()).wait() {
                         tracing::warn!("info reply: {e}");
                     }

@@ -200,27 +200,47 @@ impl Limits {
 
 /// Faults injected on purpose, for the tests that show what a fault does to the others:
 /// `USMD_FAILPOINTS=step-panic=NAME@STEP` makes every simulation whose scenario is named
-/// NAME panic in its step from step STEP on. Unset in normal use.
+/// NAME panic in its step from step STEP on; `step-hang=NAME@STEP` makes its step STEP take
+/// [`HANG`] (a step that does not end, as a put to a peer that stops reading once did).
+/// Comma-separated. Unset in normal use.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct Failpoints {
     pub step_panic: Option<(String, u64)>,
+    pub step_hang: Option<(String, u64)>,
 }
+
+/// How long the `step-hang` failpoint holds its step.
+pub const HANG: std::time::Duration = std::time::Duration::from_secs(8);
 
 impl Failpoints {
     /// Parse `USMD_FAILPOINTS`' value; the error names what is wrong.
     pub fn parse(text: &str) -> Result<Self, String> {
         let mut f = Self::default();
         for item in text.split(',').map(str::trim).filter(|s| !s.is_empty()) {
-            let Some(spec) = item.strip_prefix("step-panic=") else {
-                return Err(format!("USMD_FAILPOINTS: unknown failpoint {item:?} (known: step-panic=NAME@STEP)"));
+            let (slot, spec) = if let Some(spec) = item.strip_prefix("step-panic=") {
+                (&mut f.step_panic, spec)
+            } else if let Some(spec) = item.strip_prefix("step-hang=") {
+                (&mut f.step_hang, spec)
+            } else {
+                return Err(format!(
+                    "USMD_FAILPOINTS: unknown failpoint {item:?} (known: step-panic=NAME@STEP, step-hang=NAME@STEP)"
+                ));
             };
             let (name, step) = spec
                 .rsplit_once('@')
                 .and_then(|(n, k)| Some((n.to_owned(), k.parse::<u64>().ok()?)))
-                .ok_or_else(|| format!("USMD_FAILPOINTS: {item:?} is not step-panic=NAME@STEP"))?;
-            f.step_panic = Some((name, step));
+                .ok_or_else(|| {
+                    let kind = item.split('=').next().unwrap_or("KIND");
+                    format!("USMD_FAILPOINTS: {item:?} is not {kind}=NAME@STEP")
+                })?;
+            *slot = Some((name, step));
         }
         Ok(f)
+    }
+
+    /// The step of a simulation of this scenario name that hangs, if any.
+    pub fn step_hang_of(&self, scenario_name: &str) -> Option<u64> {
+        self.step_hang.as_ref().filter(|(n, _)| n == scenario_name).map(|(_, k)| *k)
     }
 
     /// The step from which a simulation of this scenario name panics, if any.

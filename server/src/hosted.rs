@@ -155,6 +155,8 @@ pub struct Hosted {
     /// Test failpoint (`USMD_FAILPOINTS`): the step from this step number on panics, as a bug
     /// in the step would, so that the tests can show that a panic faults only its simulation.
     pub panic_at_step: Option<u64>,
+    /// Test failpoint: this step takes [`crate::config::HANG`] (once).
+    pub hang_at_step: Option<u64>,
     /// The open recording, if any.
     recording: Option<Recording>,
     /// Messages lost by this simulation's earlier recordings.
@@ -229,6 +231,7 @@ impl Hosted {
             step_cost_s: 0.0,
             cost_window: Vec::new(),
             panic_at_step: None,
+            hang_at_step: None,
             recording: None,
             recording_lost_before: 0,
             recording_error: None,
@@ -674,6 +677,10 @@ impl Hosted {
         }
         if self.panic_at_step.is_some_and(|k| self.sim.state().step >= k) {
             panic!("failpoint step-panic at step {}", self.sim.state().step);
+        }
+        if self.hang_at_step == Some(self.sim.state().step) {
+            self.hang_at_step = None;
+            std::thread::sleep(crate::config::HANG);
         }
         let result = if self.mode == RunMode::Server {
             self.sim.step()

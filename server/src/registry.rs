@@ -57,6 +57,42 @@ pub struct Entry {
     /// Who waits for the step request in progress (REST handlers, Zenoh queries); only
     /// changed under `hosted`'s lock.
     step_waiters: Mutex<Waiters>,
+    /// The last summary taken, answered while `hosted` is held by a step that does not return.
+    snapshot: Mutex<Option<v1::SimInfo>>,
+}
+
+/// How long a request or a Zenoh query waits for a simulation's lock before it answers
+/// without it: a step holds it for microseconds; one that does not return (stuck) must not
+/// hold every request that names the simulation, or every listing.
+pub const LOCK_WAIT: Duration = Duration::from_millis(250);
+/// The same for a view (a summary, a listing, a metrics row), often on the HTTP runtime's
+/// threads: a step is over long before it; past it the last summary taken is answered.
+pub const VIEW_LOCK_WAIT: Duration = Duration::from_millis(20);
+/// The same for a command, on Zenoh's receiving thread (shared by every simulation's
+/// commands): a command that finds its simulation stuck for longer is dropped.
+pub const COMMAND_LOCK_WAIT: Duration = Duration::from_millis(5);
+
+impl Entry {
+    /// The simulation's lock, within `wait`; else the request is refused (503: try again).
+    pub fn lock_for(&self, wait: Duration) -> Result<parking_lot::MutexGuard<'_, Hosted>, RegistryError> {
+        self.hosted.try_lock_for(wait).ok_or_else(|| {
+            RegistryError::Busy(format!(
+                "simulation {} is inside a step that has not returned (its worker was taken over); try again later",
+                self.id
+            ))
+        })
+    }
+
+    /// Its summary: fresh, or the last one taken while a step that does not return holds it.
+    pub fn summary_view(&self) -> v1::SimInfo {
+        if let Some(h) = self.hosted.try_lock_for(VIEW_LOCK_WAIT) {
+            let s = h.summary(&self.server_id);
+            drop(h);
+            *self.snapshot.lock() = Some(s.clone());
+            return s;
+        }
+        self.snapshot.lock().clone().unwrap_or_else(|| v1::SimInfo { sim_id: self.id.clone(), ..Default::default() })
+    }
 }
 
 /// The waiters of a step request (a newtype for `Debug`).
@@ -190,6 +226,9 @@ pub enum RegistryError {
     /// field to lower).
     #[error("{1}")]
     TooHeavy(&'static str, String),
+    /// The simulation's lock is held by a step that does not return (503: try again).
+    #[error("{0}")]
+    Busy(String),
     /// The server has no CPU left for this (503): its realtime simulations would get late.
     #[error("the server is full: {0}")]
     Full(String),
@@ -345,7 +384,7 @@ impl Registry {
     /// Start recording a running simulation; returns the file name.
     pub fn start_recording(&self, id: &str) -> Result<String, RegistryError> {
         let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
-        let mut h = entry.hosted.lock();
+        let mut h = entry.lock_for(LOCK_WAIT)?;
         if let Some(r) = h.recording() {
             return Err(RegistryError::Conflict(format!("simulation {id} is already recording to {}", r.name())));
         }
@@ -364,7 +403,7 @@ impl Registry {
     pub fn stop_recording(&self, id: &str) -> Result<(String, bool), RegistryError> {
         let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
         let (rec, ev) = {
-            let mut h = entry.hosted.lock();
+            let mut h = entry.lock_for(LOCK_WAIT)?;
             let Some(name) = h.recording().map(Recording::name) else {
                 return Err(RegistryError::Conflict(format!("simulation {id} is not recording")));
             };
@@ -432,6 +471,7 @@ impl Registry {
         let record = scenario.record == Some(true);
         let mut hosted = Hosted::new(id.clone(), scenario)?;
         hosted.panic_at_step = self.failpoints.step_panic_of(&hosted.scenario.name);
+        hosted.hang_at_step = self.failpoints.step_hang_of(&hosted.scenario.name);
         hosted.step_cost_s = probe_step_cost(&hosted);
         self.admit(hosted.load_cores(), 0.0, "rates.step_hz")?;
         if let Some(max) = l.max_message_bytes {
@@ -474,6 +514,7 @@ impl Registry {
             outbox: Mutex::new(Outbox::default()),
             publishing: Mutex::new(()),
             step_waiters: Mutex::new(Waiters::default()),
+            snapshot: Mutex::new(None),
         });
         {
             let mut sims = self.sims.write();
@@ -503,7 +544,8 @@ impl Registry {
 
     /// The CPU the running realtime simulations take [cores], by their admission estimates.
     pub fn load_cores(&self) -> f64 {
-        self.list().iter().map(|e| e.hosted.lock().load_cores()).sum()
+        // A simulation stuck in a step holds its lock: it takes no CPU of the budget meanwhile.
+        self.list().iter().filter_map(|e| e.hosted.try_lock_for(LOCK_WAIT).map(|h| h.load_cores())).sum()
     }
 
     /// Admission by cost: a simulation that would take `cores` (in place of `replacing`, its
@@ -549,8 +591,14 @@ impl Registry {
     pub fn delete(&self, id: &str) -> Result<(), RegistryError> {
         let entry = self.sims.write().remove(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
         entry.deleted.store(true, Ordering::Release);
+        let Some(mut h) = entry.hosted.try_lock_for(LOCK_WAIT) else {
+            // Inside a step that does not return: gone from the registry now; its worker drops
+            // it when the step returns, and its recording is finished when the last handle
+            // on it goes.
+            tracing::warn!(sim = %id, "deleted while inside a step that has not returned");
+            return Ok(());
+        };
         let (ev, rec) = {
-            let mut h = entry.hosted.lock();
             let ev = h.event(EventKind::Deleted, "deleted", "");
             h.record_event(&ev);
             if h.cancel_steps() > 0 {
@@ -558,6 +606,7 @@ impl Registry {
             }
             (ev, h.take_recording())
         };
+        drop(h);
         entry.publish_event(ev);
         if let Some(rec) = rec {
             let name = rec.name();
@@ -578,7 +627,7 @@ impl Registry {
     pub fn control(&self, id: &str, op: Control) -> Result<v1::SimInfo, RegistryError> {
         let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
         let now = Instant::now();
-        let mut h = entry.hosted.lock();
+        let mut h = entry.lock_for(LOCK_WAIT)?;
         let mut out = StepOutput::default();
         let cancelled_by = match op {
             Control::Pause => {
@@ -591,7 +640,7 @@ impl Registry {
                     let would = h.load_cores_at(h.real_time_factor);
                     drop(h);
                     self.admit(would, 0.0, "real_time_factor")?;
-                    h = entry.hosted.lock();
+                    h = entry.lock_for(LOCK_WAIT)?;
                 }
                 out.events.extend(h.resume(now));
                 Some("resume")
@@ -607,7 +656,7 @@ impl Registry {
                 if new_cores > now_cores {
                     drop(h);
                     self.admit(new_cores, now_cores, "real_time_factor")?;
-                    h = entry.hosted.lock();
+                    h = entry.lock_for(LOCK_WAIT)?;
                 }
                 out.events.push(h.set_real_time_factor(rtf)?);
                 None
@@ -650,7 +699,7 @@ impl Registry {
             });
         }
         let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
-        let mut h = entry.hosted.lock();
+        let mut h = entry.lock_for(LOCK_WAIT)?;
         h.request_steps(u64::from(steps)).map_err(RegistryError::Conflict)?;
         entry.step_waiters.lock().0.push(done);
         if !entry.queued.swap(true, Ordering::AcqRel) {

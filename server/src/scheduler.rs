@@ -116,9 +116,30 @@ impl Ord for Due {
 #[derive(Debug)]
 struct Worker {
     tx: Sender<Msg>,
-    load: Arc<AtomicUsize>,
-    busy_ns: Arc<AtomicU64>,
-    inside: Arc<Inside>,
+    seat: Arc<Seat>,
+    /// Threads started in place of a stuck one.
+    replacements: AtomicUsize,
+}
+
+/// What a worker's thread works from, shared so that a new thread can take it over from one
+/// stuck inside a step: the queue, the inbox, the counters. Only its owner works it; a stuck
+/// thread that comes back and finds another owner puts its simulation back and leaves.
+struct Seat {
+    queue: Mutex<WorkerQueue>,
+    /// Locked only while waiting for a message (never during a step).
+    rx: Mutex<Receiver<Msg>>,
+    /// The id of the thread that may work this seat.
+    owner: AtomicU64,
+    /// The owner's "inside a step since" mark.
+    inside: Mutex<Arc<Inside>>,
+    load: AtomicUsize,
+    busy_ns: AtomicU64,
+}
+
+impl std::fmt::Debug for Seat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Seat").field("owner", &self.owner).field("load", &self.load).finish_non_exhaustive()
+    }
 }
 
 /// Since when a thread has been inside one step or publication, for [`Scheduler::stuck`]:
@@ -171,7 +192,28 @@ pub struct Scheduler {
     threads: Mutex<Vec<JoinHandle<()>>>,
     publisher: Mutex<Option<JoinHandle<()>>>,
     publisher_inside: Arc<Inside>,
+    /// For the threads that replace stuck ones; dropped at stop (the publisher ends when
+    /// every sender has gone).
+    publish_tx: Mutex<Option<Sender<Vec<Arc<Entry>>>>>,
     stopping: Arc<AtomicBool>,
+    epoch: Instant,
+    pacing: Pacing,
+}
+
+/// How long a worker thread may stay inside one step before a new thread takes over its
+/// other simulations.
+pub const REPLACE_STUCK_AFTER: Duration = Duration::from_secs(2);
+
+/// Most threads started in place of stuck ones, per worker: each stuck thread stays until its
+/// step returns, so this bounds the threads a step that never returns can leave behind.
+pub const MAX_REPLACEMENTS: usize = 4;
+
+/// Threads started in place of stuck workers since the server started (`/metrics`).
+static REPLACED: AtomicU64 = AtomicU64::new(0);
+
+/// How often a stuck worker thread was replaced since the server started.
+pub fn worker_replacements() -> u64 {
+    REPLACED.load(Ordering::Relaxed)
 }
 
 impl Scheduler {
@@ -195,28 +237,63 @@ impl Scheduler {
         })?;
         for i in 0..workers.max(1) {
             let (tx, rx) = channel();
-            let load = Arc::new(AtomicUsize::new(0));
-            let l = load.clone();
-            let busy_ns = Arc::new(AtomicU64::new(0));
-            let busy = busy_ns.clone();
-            let stop = stopping.clone();
-            let out = publish_tx.clone();
             let inside = Arc::new(Inside::new(epoch));
-            let ins = inside.clone();
-            threads.push(
-                std::thread::Builder::new()
-                    .name(format!("usm-worker-{i}"))
-                    .spawn(move || supervise(i, rx, out, l, busy, &ins, stop, pacing))?,
-            );
-            ws.push(Worker { tx, load, busy_ns, inside });
+            let seat = Arc::new(Seat {
+                queue: Mutex::new(WorkerQueue::default()),
+                rx: Mutex::new(rx),
+                owner: AtomicU64::new(0),
+                inside: Mutex::new(inside.clone()),
+                load: AtomicUsize::new(0),
+                busy_ns: AtomicU64::new(0),
+            });
+            threads.push(spawn_worker(i, seat.clone(), 0, inside, publish_tx.clone(), stopping.clone(), pacing)?);
+            ws.push(Worker { tx, seat, replacements: AtomicUsize::new(0) });
         }
         Ok(Self {
             workers: ws,
             threads: Mutex::new(threads),
             publisher: Mutex::new(Some(publisher)),
             publisher_inside,
+            publish_tx: Mutex::new(Some(publish_tx)),
             stopping,
+            epoch,
+            pacing,
         })
+    }
+
+    /// Start a new thread on every worker whose thread has been inside one step for at least
+    /// `at_least` (at most [`MAX_REPLACEMENTS`] per worker): it takes over the queue and the
+    /// inbox, so that the worker's other simulations step on; the stuck thread leaves when its
+    /// step returns. Returns, per replaced worker, its name, how long it was stuck and how
+    /// many simulations it carries.
+    pub fn replace_stuck(&self, at_least: Duration) -> Vec<(String, Duration, usize)> {
+        let mut out = Vec::new();
+        if self.stopping.load(Ordering::Acquire) {
+            return out;
+        }
+        for (i, w) in self.workers.iter().enumerate() {
+            let stuck_for = w.seat.inside.lock().for_how_long();
+            if stuck_for < at_least || stuck_for.is_zero() {
+                continue;
+            }
+            if w.replacements.load(Ordering::Relaxed) >= MAX_REPLACEMENTS {
+                continue;
+            }
+            let Some(publish_tx) = self.publish_tx.lock().clone() else { continue };
+            let inside = Arc::new(Inside::new(self.epoch));
+            let id = w.seat.owner.fetch_add(1, Ordering::AcqRel) + 1;
+            *w.seat.inside.lock() = inside.clone();
+            match spawn_worker(i, w.seat.clone(), id, inside, publish_tx, self.stopping.clone(), self.pacing) {
+                Ok(t) => {
+                    self.threads.lock().push(t);
+                    w.replacements.fetch_add(1, Ordering::Relaxed);
+                    REPLACED.fetch_add(1, Ordering::Relaxed);
+                    out.push((format!("usm-worker-{i}"), stuck_for, w.seat.load.load(Ordering::Relaxed)));
+                }
+                Err(e) => tracing::error!("usm-worker-{i} is stuck and no thread could be started in its place: {e}"),
+            }
+        }
+        out
     }
 
     /// Per worker, in order.
@@ -224,9 +301,9 @@ impl Scheduler {
         self.workers
             .iter()
             .map(|w| WorkerStats {
-                sims: w.load.load(Ordering::Relaxed),
-                busy_ns: w.busy_ns.load(Ordering::Relaxed),
-                stuck: w.inside.for_how_long(),
+                sims: w.seat.load.load(Ordering::Relaxed),
+                busy_ns: w.seat.busy_ns.load(Ordering::Relaxed),
+                stuck: w.seat.inside.lock().for_how_long(),
             })
             .collect()
     }
@@ -236,9 +313,10 @@ impl Scheduler {
     /// holds a thread for seconds is a Zenoh put that cannot go out, above all with the
     /// LowLatency transport, where a subscriber that stops reading blocks every put to it.
     pub fn stuck(&self, at_least: Duration) -> Vec<(String, Duration)> {
-        let workers = self.workers.iter().enumerate().map(|(i, w)| (format!("usm-worker-{i}"), &w.inside));
+        let workers =
+            self.workers.iter().enumerate().map(|(i, w)| (format!("usm-worker-{i}"), w.seat.inside.lock().clone()));
         workers
-            .chain(std::iter::once(("usm-publisher".to_owned(), &self.publisher_inside)))
+            .chain(std::iter::once(("usm-publisher".to_owned(), self.publisher_inside.clone())))
             .map(|(name, inside)| (name, inside.for_how_long()))
             .filter(|(_, d)| *d >= at_least && !d.is_zero())
             .collect()
@@ -246,7 +324,7 @@ impl Scheduler {
 
     /// The least loaded worker, for a new simulation.
     pub fn pick_worker(&self) -> usize {
-        self.workers.iter().enumerate().min_by_key(|(_, w)| w.load.load(Ordering::Relaxed)).map_or(0, |(i, _)| i)
+        self.workers.iter().enumerate().min_by_key(|(_, w)| w.seat.load.load(Ordering::Relaxed)).map_or(0, |(i, _)| i)
     }
 
     pub fn schedule(&self, entry: Arc<Entry>) {
@@ -262,6 +340,7 @@ impl Scheduler {
         for w in &self.workers {
             let _ = w.tx.send(Msg::Stop);
         }
+        self.publish_tx.lock().take();
         let deadline = Instant::now() + timeout;
         let threads = std::mem::take(&mut *self.threads.lock());
         for t in threads {
@@ -285,13 +364,32 @@ pub(crate) fn join_until(t: JoinHandle<()>, deadline: Instant, what: &str) {
     }
 }
 
-/// What a worker owns across a restart: its queue and the simulation it is working on.
+/// A worker's queue, kept across a restart and handed to a replacement thread.
 #[derive(Default)]
 struct WorkerQueue {
     heap: BinaryHeap<Due>,
-    /// The simulation popped from the heap and not yet pushed back: if the worker panics,
-    /// this is the one it was working on.
-    current: Option<Arc<Entry>>,
+    seq: u64,
+}
+
+impl WorkerQueue {
+    fn push(&mut self, deadline: Instant, generation: u64, entry: Arc<Entry>) {
+        self.seq += 1;
+        self.heap.push(Due { deadline, seq: self.seq, generation, entry });
+    }
+}
+
+fn spawn_worker(
+    index: usize,
+    seat: Arc<Seat>,
+    id: u64,
+    inside: Arc<Inside>,
+    out: Sender<Vec<Arc<Entry>>>,
+    stopping: Arc<AtomicBool>,
+    pacing: Pacing,
+) -> std::io::Result<JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name(format!("usm-worker-{index}"))
+        .spawn(move || supervise(index, &seat, id, &out, &inside, &stopping, pacing))
 }
 
 /// Worker restarts after a panic outside a simulation's step (`/metrics`).
@@ -305,32 +403,32 @@ pub fn worker_restarts() -> u64 {
 /// Run a worker and restart it, with its queue, when it panics outside a step (a panic
 /// inside one is caught by [`tick`]): the simulation it was working on is faulted, the
 /// others go on. Says so in the log and in `usm_worker_restarts_total`.
-#[allow(clippy::too_many_arguments)]
 fn supervise(
     index: usize,
-    rx: Receiver<Msg>,
-    out: Sender<Vec<Arc<Entry>>>,
-    load: Arc<AtomicUsize>,
-    busy_ns: Arc<AtomicU64>,
+    seat: &Seat,
+    id: u64,
+    out: &Sender<Vec<Arc<Entry>>>,
     inside: &Inside,
-    stopping: Arc<AtomicBool>,
+    stopping: &AtomicBool,
     pacing: Pacing,
 ) {
-    let mut queue = WorkerQueue::default();
+    // The simulation popped from the queue and not yet pushed back: if the worker panics,
+    // this is the one it was working on.
+    let mut current: Option<Arc<Entry>> = None;
     loop {
         let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            run_worker(&mut queue, &rx, &out, &load, &busy_ns, inside, &stopping, pacing);
+            run_worker(seat, id, &mut current, out, inside, stopping, pacing);
         }));
         let Err(panic) = run else { return };
         inside.leave();
         RESTARTS.fetch_add(1, Ordering::Relaxed);
         let why = panic_message(panic.as_ref());
-        if let Some(e) = queue.current.take() {
+        if let Some(e) = current.take() {
             tracing::error!(sim = %e.id, "usm-worker-{index} panicked working on it, restarted; the simulation is faulted: {why}");
             let mut h = e.hosted.lock();
             let o = h.fault_internal(&format!("panic in its worker: {why}"));
             e.queued.store(false, Ordering::Release);
-            load.fetch_sub(1, Ordering::Relaxed);
+            seat.load.fetch_sub(1, Ordering::Relaxed);
             e.enqueue(o);
             e.answer_steps(&Err(format!("simulation {} faulted: {why}", e.id)));
             drop(h);
@@ -341,31 +439,30 @@ fn supervise(
     }
 }
 
-#[allow(clippy::too_many_arguments)]
 fn run_worker(
-    queue: &mut WorkerQueue,
-    rx: &Receiver<Msg>,
+    seat: &Seat,
+    id: u64,
+    current: &mut Option<Arc<Entry>>,
     out: &Sender<Vec<Arc<Entry>>>,
-    load: &AtomicUsize,
-    busy_ns: &AtomicU64,
     inside: &Inside,
     stopping: &AtomicBool,
     pacing: Pacing,
 ) {
     let Pacing { quantum, coalesce, publish_inline } = pacing;
-    let heap = &mut queue.heap;
+    let load = &seat.load;
     // Simulations with outputs queued in their outbox during this burst.
     let mut held: Vec<Arc<Entry>> = Vec::with_capacity(MAX_HELD);
     let mut last_wake = Instant::now();
     let mut burst_outputs = 0usize;
-    let mut seq = 0u64;
-    let mut push = |heap: &mut BinaryHeap<Due>, deadline: Instant, generation: u64, entry: Arc<Entry>| {
-        seq += 1;
-        heap.push(Due { deadline, seq, generation, entry });
-    };
+    let next_deadline = || seat.queue.lock().heap.peek().map(|d| d.deadline);
     loop {
+        if seat.owner.load(Ordering::Acquire) != id {
+            // Replaced while stuck: the new thread works this seat now.
+            hand_off(&mut held, out);
+            return;
+        }
         let now = Instant::now();
-        let burst_over = heap.peek().is_none_or(|d| d.deadline > now + coalesce);
+        let burst_over = next_deadline().is_none_or(|d| d > now + coalesce);
         if burst_over || held.len() >= MAX_HELD {
             hand_off(&mut held, out);
         }
@@ -375,25 +472,28 @@ fn run_worker(
         // Drain the inbox without blocking when work is due; otherwise sleep on it until
         // the earliest deadline, but at least until one quantum after the last wake-up.
         let now = Instant::now();
-        let msg = match heap.peek() {
-            Some(d) if d.deadline <= now + coalesce => match rx.try_recv() {
-                Ok(m) => Some(m),
-                Err(TryRecvError::Empty) => None,
-                Err(TryRecvError::Disconnected) => return,
-            },
-            Some(d) => match rx.recv_timeout(d.deadline.max(last_wake + quantum).saturating_duration_since(now)) {
-                Ok(m) => Some(m),
-                Err(RecvTimeoutError::Timeout) => {
-                    last_wake = Instant::now();
-                    None
-                }
-                Err(RecvTimeoutError::Disconnected) => return,
-            },
-            None => match rx.recv_timeout(Duration::from_millis(200)) {
-                Ok(m) => Some(m),
-                Err(RecvTimeoutError::Timeout) => None,
-                Err(RecvTimeoutError::Disconnected) => return,
-            },
+        let msg = {
+            let rx = seat.rx.lock();
+            match next_deadline() {
+                Some(d) if d <= now + coalesce => match rx.try_recv() {
+                    Ok(m) => Some(m),
+                    Err(TryRecvError::Empty) => None,
+                    Err(TryRecvError::Disconnected) => return,
+                },
+                Some(d) => match rx.recv_timeout(d.max(last_wake + quantum).saturating_duration_since(now)) {
+                    Ok(m) => Some(m),
+                    Err(RecvTimeoutError::Timeout) => {
+                        last_wake = Instant::now();
+                        None
+                    }
+                    Err(RecvTimeoutError::Disconnected) => return,
+                },
+                None => match rx.recv_timeout(Duration::from_millis(200)) {
+                    Ok(m) => Some(m),
+                    Err(RecvTimeoutError::Timeout) => None,
+                    Err(RecvTimeoutError::Disconnected) => return,
+                },
+            }
         };
         match msg {
             Some(Msg::Stop) => {
@@ -406,13 +506,14 @@ fn run_worker(
                 {
                     // The window opens one period before the first deadline: the first step
                     // is computed at the start of the interval it simulates.
-                    let mut h = e.hosted.lock();
-                    if h.runs_on_clock() {
-                        let period = h.period();
-                        h.start_rtf_window_at(now.checked_sub(period).unwrap_or(now));
+                    if let Some(mut h) = e.hosted.try_lock_for(crate::registry::LOCK_WAIT) {
+                        if h.runs_on_clock() {
+                            let period = h.period();
+                            h.start_rtf_window_at(now.checked_sub(period).unwrap_or(now));
+                        }
                     }
                 }
-                push(heap, now, generation, e);
+                seat.queue.lock().push(now, generation, e);
                 continue;
             }
             None => {}
@@ -422,24 +523,27 @@ fn run_worker(
             return;
         }
         let now = Instant::now();
-        let Some(top) = heap.peek() else { continue };
-        if top.deadline > now + coalesce {
-            continue;
-        }
-        let Some(Due { deadline, entry, generation, .. }) = heap.pop() else { continue };
+        let popped = {
+            let mut q = seat.queue.lock();
+            match q.heap.peek() {
+                Some(top) if top.deadline <= now + coalesce => q.heap.pop(),
+                _ => None,
+            }
+        };
+        let Some(Due { deadline, entry, generation, .. }) = popped else { continue };
         if generation != entry.generation.load(Ordering::Acquire) {
             // Superseded by a later Schedule of the same simulation.
             load.fetch_sub(1, Ordering::Relaxed);
             continue;
         }
-        queue.current = Some(entry.clone());
+        *current = Some(entry.clone());
         inside.enter();
         let Ticked { mut next, mut produced, started, mut done, mut late } = tick(&entry, deadline);
         // A late step means a stall (of this worker, of the process or of the whole VM):
         // step the same simulation again at once, while its data is in the caches, until
         // it is back on time or has had CATCH_UP_BATCH steps. Stepping every backlog in
-        // deadline order instead costs a cold step each (14 against 8 us) and keeps all of
-        // them late for longer (BENCHMARKS.md: late steps per emulated stall).
+        // deadline order instead costs a cold step each and keeps all of them late for
+        // longer (BENCHMARKS.md: late steps per emulated stall).
         let mut batch = 1;
         while late && batch < CATCH_UP_BATCH {
             let Some(n) = next else { break };
@@ -454,8 +558,8 @@ fn run_worker(
             // rest wait for the burst's end and go through the publisher thread. So do all
             // outputs while this worker is behind: catching up after a stall sends bursts
             // that can fill Zenoh's transmit queue, and a put waiting for room there must
-            // not slow the catching up (measured: one 13 ms stall then grew, with every put
-            // inline, into a second of late steps).
+            // not slow the catching up (one stall then grew, with every put inline, into a
+            // second of late steps: BENCHMARKS.md).
             let behind = done > deadline + quantum + BEHIND_MARGIN;
             if burst_outputs < publish_inline && !behind {
                 entry.flush();
@@ -467,10 +571,11 @@ fn run_worker(
         }
         inside.leave();
         let busy = u64::try_from(busy_until.saturating_duration_since(started).as_nanos()).unwrap_or(u64::MAX);
-        busy_ns.fetch_add(busy, Ordering::Relaxed);
-        queue.current = None;
+        seat.busy_ns.fetch_add(busy, Ordering::Relaxed);
+        *current = None;
         match next {
-            Some(next) => push(heap, next, generation, entry),
+            // Back into the seat's queue, whichever thread works it now.
+            Some(next) => seat.queue.lock().push(next, generation, entry),
             None => {
                 load.fetch_sub(1, Ordering::Relaxed);
             }

@@ -145,6 +145,15 @@ async fn watch_stuck(registry: Arc<Registry>) {
     let mut every = tokio::time::interval(Duration::from_millis(250));
     loop {
         every.tick().await;
+        for (thread, d, sims) in registry.scheduler.replace_stuck(crate::scheduler::REPLACE_STUCK_AFTER) {
+            tracing::error!(
+                thread = %thread,
+                "stuck for {:.1} s in one step or publication: a new thread takes over its {sims} simulation(s); \
+                 the stuck one leaves when its step returns",
+                d.as_secs_f64()
+            );
+            warned.remove(&thread);
+        }
         let stuck = registry.scheduler.stuck(STUCK);
         for (thread, d) in &stuck {
             if !warned.contains_key(thread) {

@@ -29,6 +29,9 @@ fn failpoints_parse_or_name_what_is_wrong() {
     assert!(Failpoints::parse("").unwrap().step_panic.is_none());
     assert!(Failpoints::parse("step-panic=boom").unwrap_err().contains("step-panic=NAME@STEP"));
     assert!(Failpoints::parse("crash").unwrap_err().contains("unknown failpoint"));
+    let f = Failpoints::parse("step-panic=a@1, step-hang=b@2").unwrap();
+    assert_eq!((f.step_panic_of("a"), f.step_hang_of("b"), f.step_hang_of("a")), (Some(1), Some(2), None));
+    assert!(Failpoints::parse("step-hang=b").unwrap_err().contains("step-hang=NAME@STEP"));
 }
 
 #[test]

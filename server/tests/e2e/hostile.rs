@@ -217,6 +217,43 @@ fn a_panic_in_one_simulation_faults_it_alone() {
     assert_eq!(server.sim(&good)["status"], "running");
 }
 
+/// Issue 16: a step that does not end (failpoint `step-hang`, as a Zenoh put to a peer that
+/// stopped reading once did) froze every simulation of its worker until it returned. After
+/// 2 s a new thread takes over the worker's queue: the others step on, new ones too.
+#[test]
+fn a_stuck_worker_is_replaced_and_its_other_simulations_step_on() {
+    let server = Server::start_with_env("stuck", &["--workers", "1"], &[("USMD_FAILPOINTS", "step-hang=stall@30")]);
+    let good = server.create(&scenario_text("paper-case-1.json"));
+    let stall = server.create(&scenario_with("paper-case-2.json", json!({"name": "stall"})));
+    assert!(eventually(T, || server.sim(&stall)["step"].as_u64().unwrap() >= 20), "{}", server.sim(&stall));
+    // Frozen with it at first (one worker), then taken over.
+    std::thread::sleep(Duration::from_millis(3500));
+    let n = steps_in(&server, &good, Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "{n} steps in 1 s beside a stuck step");
+    // Requests that name the stuck simulation answer at once: its last summary, or 503.
+    let t = Instant::now();
+    let v = server.sim(&stall);
+    assert!(v["step"].as_u64().unwrap() <= 30, "{v}");
+    let (s, v) = server.request("POST", &format!("/v1/sims/{stall}/pause"), None);
+    assert_eq!(s, 503, "{v}");
+    assert!(v["detail"].as_str().unwrap().contains("has not returned"), "{v}");
+    assert!(server.request("GET", "/v1/sims", None).0 == 200);
+    assert!(t.elapsed() < Duration::from_secs(2), "{:?}", t.elapsed());
+    let fresh = server.create(&scenario_text("paper-case-1.json"));
+    let n = steps_in(&server, &fresh, Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "{n} steps in 1 s of a new simulation");
+    let (_, text) = server.get_text("/metrics");
+    assert!(text.lines().any(|l| l == "usm_worker_replacements_total 1"), "{text}");
+    assert!(text.lines().any(|l| l == "usm_worker_stuck_seconds{worker=\"0\"} 0"), "{text}");
+    // The step returns (after 8 s): the stuck thread hands the simulation back and leaves;
+    // it steps on at its rate, once per period (not twice: one thread works the queue).
+    assert!(eventually(Duration::from_secs(15), || server.sim(&stall)["step"].as_u64().unwrap() > 40));
+    let n = steps_in(&server, &stall, Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "{n} steps in 1 s after the stuck step returned");
+    let n = steps_in(&server, &good, Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "{n} steps in 1 s");
+}
+
 #[test]
 fn a_web_page_cannot_drive_the_server() {
     let server = Server::start("csrf", &[]);
