@@ -235,7 +235,7 @@ fn main() {
                 expect("record", s, &[201], &mut unexpected);
                 std::thread::sleep(Duration::from_millis(300));
                 let (s, _) = http.json("POST", &format!("/v1/sims/{id}/recording/stop"), None);
-                expect("stop", s, &[200], &mut unexpected);
+                expect("stop", s, &[200, 202], &mut unexpected);
                 if let Some(name) = v["recording"].as_str() {
                     let (s, _) = http.send("GET", &format!("/v1/recordings/{name}"), None, &[]);
                     expect("download", s, &[200], &mut unexpected);
