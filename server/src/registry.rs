@@ -507,7 +507,7 @@ impl Registry {
             state_pub,
             events_pub,
             _token: token,
-            worker: self.scheduler.pick_worker(),
+            worker: self.pick_worker(),
             queued: AtomicBool::new(false),
             generation: AtomicU64::new(0),
             deleted: AtomicBool::new(false),
@@ -580,6 +580,22 @@ impl Registry {
             )));
         }
         Ok(())
+    }
+
+    /// The worker with the least estimated load (cores of step time of its running realtime
+    /// simulations), then the fewest simulations: a few heavy simulations do not share a
+    /// worker while another has light ones only.
+    fn pick_worker(&self) -> usize {
+        let stats = self.scheduler.stats();
+        let mut cores = vec![0.0f64; stats.len()];
+        for e in self.list() {
+            if let (Some(h), Some(c)) = (e.hosted.try_lock_for(VIEW_LOCK_WAIT), cores.get_mut(e.worker)) {
+                *c += h.load_cores();
+            }
+        }
+        (0..stats.len())
+            .min_by(|&a, &b| cores[a].total_cmp(&cores[b]).then(stats[a].sims.cmp(&stats[b].sims)))
+            .unwrap_or_else(|| self.scheduler.pick_worker())
     }
 
     fn enqueue(&self, entry: &Arc<Entry>) {

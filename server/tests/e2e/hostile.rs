@@ -444,6 +444,22 @@ fn heavy_gait(links: usize, step_hz: u32) -> String {
     v.to_string()
 }
 
+/// Issue 16: placement counted simulations, not their cost: a heavy simulation shared its
+/// worker with every other second light one. Now a new one goes to the least loaded worker.
+#[test]
+fn a_new_simulation_goes_to_the_least_loaded_worker() {
+    let server = Server::start("place", &["--workers", "2"]);
+    let heavy = server.request("POST", "/v1/sims", Some(&heavy_gait(128, 500)));
+    assert_eq!(heavy.0, 201, "{}", heavy.1);
+    for _ in 0..3 {
+        server.create(&scenario_text("paper-case-1.json"));
+    }
+    let m = crate::parse_metrics(&server.get_text("/metrics").1);
+    let (w0, w1) = (m["usm_worker_sims{worker=\"0\"}"], m["usm_worker_sims{worker=\"1\"}"]);
+    // By count it would be 2 and 2.
+    assert_eq!((w0.min(w1), w0.max(w1)), (1.0, 3.0), "worker 0: {w0}, worker 1: {w1}");
+}
+
 /// Issue 16: admission counted simulations, not their cost: a few 256-link, 2 kHz gait
 /// simulations made every other simulation late.
 #[test]
