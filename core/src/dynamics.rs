@@ -11,7 +11,7 @@
 //! The added mass of (8) makes each link's translational inertia anisotropic,
 //! `m_i I + mu_i n_i n_i^T`, and the added inertia of (12) adds lambda_1 to j_i; both are
 //! moved to the left-hand side so that the accelerations are solved for exactly, as (18)
-//! and (22) are solved together (note 7).
+//! and (22) are solved together (correction 7 of `docs/model.md`).
 //!
 //! The same factorization also solves `(M + c D^T D) z = D^T tau`, the mass matrix
 //! stiffened by an implicit joint spring c (a third unknown per joint): that is the linear

@@ -1,6 +1,7 @@
 //! Hydrodynamic coefficients of a link and the fluid forces of eqs. (7)-(12).
 //!
-//! Coefficient formulas: Kelasidi et al. 2014 (ICRA), as given in `model-notes.md`.
+//! Coefficient formulas: Kelasidi et al. 2014 (ICRA), as given in `docs/model.md`,
+//! "Hydrodynamic coefficients".
 
 use std::f64::consts::PI;
 
@@ -37,7 +38,7 @@ pub struct FluidConstants {
 
 impl HydroCoeffs {
     /// Coefficients of a link of half length `l` with elliptic section semi-axes `a`, `b`
-    /// (model-notes.md, "Hydrodynamic coefficients"). The linear drag defaults to the
+    /// (`docs/model.md`, "Hydrodynamic coefficients"). The linear drag defaults to the
     /// nonlinear coefficients, as in the paper.
     pub fn for_link(half_length_m: f64, a: f64, b: f64, fluid: &FluidConstants) -> Self {
         let rho = fluid.density_kg_m3;
@@ -57,7 +58,7 @@ impl HydroCoeffs {
     }
 }
 
-/// Drag on one link, eqs. (9)-(11) with correction 2 of the notes: the drag is
+/// Drag on one link, eqs. (9)-(11) with correction 2 of `docs/model.md`: the drag is
 /// `-[c_t v_rx; c_n v_ry]` (linear) plus `-[c_t sgn(v_rx) v_rx^2; c_n sgn(v_ry) v_ry^2]`
 /// (nonlinear) in the link frame, rotated to the global frame by R(psi_i) of eq. (2).
 ///
@@ -73,7 +74,7 @@ pub fn drag_force(h: &HydroCoeffs, tangent: [f64; 2], normal: [f64; 2], v_rel: [
     [tangent[0] * fx + normal[0] * fy, tangent[1] * fx + normal[1] * fy]
 }
 
-/// The velocity-dependent part of the added-mass force (8), kept as printed (note 8):
+/// The velocity-dependent part of the added-mass force (8), kept as printed (correction 8 of `docs/model.md`):
 /// `-mu psi_dot n (t . V)`, the second matrix of (8) being `n t^T`.
 #[inline]
 pub fn added_mass_current_force(

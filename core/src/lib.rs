@@ -2,10 +2,11 @@
 //!
 //! The pure heart of usm-sim: the model of an underwater swimming manipulator (USM) of
 //! Sverdrup-Thygeson et al., "Modeling of underwater swimming manipulators", IFAC 2016,
-//! with the corrections of `model-notes.md`; its hydrodynamics, a stiff-capable fixed-step
-//! integrator, LOS guidance, the CM PD law, force allocation with T(psi), the joint
-//! heading law and the joint servo. No async runtime, no network, no files; the same
-//! scenario gives bit-identical results on the same machine.
+//! with the corrections of `docs/model.md`; its hydrodynamics, a stiff-capable integrator
+//! (ROS34PW2, each control step refined where its error estimate asks), LOS guidance, the
+//! CM PD law, force allocation with T(psi), the joint heading law and the joint servo. No
+//! async runtime, no network, no files; the same scenario gives bit-identical results on
+//! the same machine.
 //!
 //! ```
 //! use usm_core::{Scenario, Simulation};

@@ -1,6 +1,6 @@
 //! The paper's own formulation of the equations of motion: (18) and (22) with the dense
 //! matrices K and V, solved together as one (n+2)x(n+2) symmetric system in
-//! [psi_ddot; p_ddot] (note 7). O(n^3): this is the reference that the O(n) solver of
+//! [psi_ddot; p_ddot] (correction 7 of `docs/model.md`). O(n^3): this is the reference that the O(n) solver of
 //! [`crate::dynamics`] is tested against, not the production path.
 
 use crate::dynamics::JointDrive;
@@ -8,7 +8,7 @@ use crate::hydro::drag_force;
 use crate::kinematics::velocities_via_k;
 use crate::model::Model;
 
-/// (psi_ddot, p_ddot) by eqs. (18) and (22) as corrected in `model-notes.md`.
+/// (psi_ddot, p_ddot) by eqs. (18) and (22) as corrected in `docs/model.md` (corrections 4, 5, 7).
 /// Returns None if the system is singular.
 #[allow(clippy::too_many_arguments)]
 pub fn accelerations(
@@ -108,7 +108,7 @@ pub fn accelerations(
 
     // (18), written as M_p^-1 p_ddot + (psi_ddot terms) = (the rest), with
     // X_ddot = K^T (C psi_dot^2 + S psi_ddot) + e p_x_ddot and
-    // Y_ddot = K^T (S psi_dot^2 - C psi_ddot) + e p_y_ddot (note 1).
+    // Y_ddot = K^T (S psi_dot^2 - C psi_ddot) + e p_y_ddot (correction 1 of `docs/model.md`).
     let mt = model.total_mass_kg;
     let (mut ss, mut sc, mut cc) = (0.0, 0.0, 0.0);
     for i in 0..n {

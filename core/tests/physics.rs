@@ -476,7 +476,7 @@ fn effector_force_accelerates_the_cm_by_newton() {
 
 #[test]
 fn sideways_motion_is_damped_by_drag() {
-    // Correction 2 of the notes: drag opposes the relative velocity in every direction.
+    // Correction 2 of `docs/model.md`: drag opposes the relative velocity in every direction.
     let mut rng = rng(8);
     let model = random_model(&mut rng, 6, 0, [0.0; 2]);
     let mut ws = DynamicsWorkspace::new(&model);
