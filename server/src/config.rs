@@ -65,6 +65,11 @@ pub struct ServeArgs {
     /// (the estimates count a simulation's first, dearest steps too).
     #[arg(long, env = "USMD_MAX_LOAD")]
     pub max_load: Option<f64>,
+    /// Most a scheduler worker may be busy, measured over the last second, with a new
+    /// realtime simulation's estimated share added (default 0.9): past it the simulation is
+    /// refused (503) instead of making that worker's simulations late.
+    #[arg(long, env = "USMD_MAX_WORKER_UTILISATION")]
+    pub max_worker_utilisation: Option<f64>,
     /// Most replays running at once (default 16).
     #[arg(long, env = "USMD_MAX_REPLAYS")]
     pub max_replays: Option<usize>,
@@ -134,6 +139,7 @@ pub struct FileConfig {
     pub max_connections: Option<usize>,
     pub http_idle_timeout: Option<f64>,
     pub max_load: Option<f64>,
+    pub max_worker_utilisation: Option<f64>,
     pub max_replays: Option<usize>,
     pub max_downloads: Option<usize>,
     pub max_recording_bytes: Option<u64>,
@@ -161,6 +167,8 @@ pub struct Limits {
     pub http_idle_s: f64,
     /// CPU budget of running realtime simulations [cores].
     pub max_load: f64,
+    /// Busy fraction a scheduler worker may reach with a new realtime simulation.
+    pub max_worker_utilisation: f64,
     pub max_replays: usize,
     pub max_downloads: usize,
     pub max_recording_bytes: u64,
@@ -179,6 +187,7 @@ impl Default for Limits {
             max_connections: 256,
             http_idle_s: 30.0,
             max_load: f64::INFINITY,
+            max_worker_utilisation: 0.9,
             max_replays: 16,
             max_downloads: 8,
             max_recording_bytes: 4 << 30,
@@ -345,6 +354,11 @@ impl ServeConfig {
                 max_connections: args.max_connections.or(file.max_connections).unwrap_or(d.max_connections).max(1),
                 http_idle_s: args.http_idle_timeout.or(file.http_idle_timeout).unwrap_or(d.http_idle_s),
                 max_load: args.max_load.or(file.max_load).filter(|x| *x > 0.0).unwrap_or(d.max_load),
+                max_worker_utilisation: args
+                    .max_worker_utilisation
+                    .or(file.max_worker_utilisation)
+                    .filter(|x| *x > 0.0)
+                    .unwrap_or(d.max_worker_utilisation),
                 max_replays: args.max_replays.or(file.max_replays).unwrap_or(d.max_replays),
                 max_downloads: args.max_downloads.or(file.max_downloads).unwrap_or(d.max_downloads).max(1),
                 max_recording_bytes: args

@@ -473,7 +473,8 @@ impl Registry {
         hosted.panic_at_step = self.failpoints.step_panic_of(&hosted.scenario.name);
         hosted.hang_at_step = self.failpoints.step_hang_of(&hosted.scenario.name);
         hosted.step_cost_s = probe_step_cost(&hosted);
-        self.admit(hosted.load_cores(), 0.0, "rates.step_hz")?;
+        let worker = self.pick_worker();
+        self.admit(hosted.load_cores(), 0.0, "rates.step_hz", worker)?;
         if let Some(max) = l.max_message_bytes {
             let largest = hosted.info(&self.server_id).encoded_len().max(hosted.state_message().encoded_len());
             if largest > max {
@@ -507,7 +508,7 @@ impl Registry {
             state_pub,
             events_pub,
             _token: token,
-            worker: self.pick_worker(),
+            worker,
             queued: AtomicBool::new(false),
             generation: AtomicU64::new(0),
             deleted: AtomicBool::new(false),
@@ -552,8 +553,9 @@ impl Registry {
     /// own share before a change) fits when no worker is too small for it and the running
     /// ones stay within the budget; else the answer says how much it needs and what is left.
     /// `field` is what the client can lower (a refusal of the simulation on its own is the
-    /// request's fault: 422 naming it; a full budget is the server's state: 503).
-    fn admit(&self, cores: f64, replacing: f64, field: &'static str) -> Result<(), RegistryError> {
+    /// request's fault: 422 naming it; a full budget is the server's state: 503). `worker`
+    /// is the one it runs on.
+    fn admit(&self, cores: f64, replacing: f64, field: &'static str, worker: usize) -> Result<(), RegistryError> {
         if cores <= 0.0 {
             return Ok(());
         }
@@ -566,6 +568,19 @@ impl Registry {
                  real_time_factor, or use the fast or lockstep clock"
             ),
             ));
+        }
+        // The worker's measured busy fraction (steps and publication, over the last second):
+        // what the estimates miss (publication, the cache) is in it.
+        let busy = self.scheduler.utilisation().get(worker).copied().unwrap_or(0.0);
+        let max = self.limits.max_worker_utilisation;
+        if busy + (cores - replacing).max(0.0) > max {
+            return Err(RegistryError::Full(format!(
+                "scheduler worker {worker} is busy {:.0} % of its time (the last second) and this simulation \
+                 needs an estimated {cores:.3} cores more than it takes now; the limit is {:.0} % \
+                 (--max-worker-utilisation): its realtime simulations would get late",
+                busy * 100.0,
+                max * 100.0
+            )));
         }
         if !self.limits.max_load.is_finite() {
             // No budget (the default): no need to sum every simulation's share.
@@ -655,7 +670,7 @@ impl Registry {
                     // Not counted while paused: admitted again on resume.
                     let would = h.load_cores_at(h.real_time_factor);
                     drop(h);
-                    self.admit(would, 0.0, "real_time_factor")?;
+                    self.admit(would, 0.0, "real_time_factor", entry.worker)?;
                     h = entry.lock_for(LOCK_WAIT)?;
                 }
                 out.events.extend(h.resume(now));
@@ -671,7 +686,7 @@ impl Registry {
                 let (now_cores, new_cores) = (h.load_cores(), h.load_cores_at(rtf));
                 if new_cores > now_cores {
                     drop(h);
-                    self.admit(new_cores, now_cores, "real_time_factor")?;
+                    self.admit(new_cores, now_cores, "real_time_factor", entry.worker)?;
                     h = entry.lock_for(LOCK_WAIT)?;
                 }
                 out.events.push(h.set_real_time_factor(rtf)?);

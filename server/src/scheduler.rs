@@ -198,7 +198,14 @@ pub struct Scheduler {
     stopping: Arc<AtomicBool>,
     epoch: Instant,
     pacing: Pacing,
+    /// Each worker's busy fraction over the last sampled window (f64 bits), and the
+    /// previous sample (when, busy_ns per worker) it was measured from.
+    utilisation: Vec<AtomicU64>,
+    last_sample: Mutex<Option<(Instant, Vec<u64>)>>,
 }
+
+/// The shortest window a worker's utilisation is measured over.
+const UTILISATION_WINDOW: Duration = Duration::from_secs(1);
 
 /// How long a worker thread may stay inside one step before a new thread takes over its
 /// other simulations.
@@ -255,10 +262,35 @@ impl Scheduler {
             publisher: Mutex::new(Some(publisher)),
             publisher_inside,
             publish_tx: Mutex::new(Some(publish_tx)),
+            utilisation: (0..workers.max(1)).map(|_| AtomicU64::new(0f64.to_bits())).collect(),
+            last_sample: Mutex::new(None),
             stopping,
             epoch,
             pacing,
         })
+    }
+
+    /// Measure each worker's busy fraction since the previous call (at least
+    /// [`UTILISATION_WINDOW`] ago; sooner calls change nothing). `now` is the caller's clock.
+    pub fn sample_utilisation(&self, now: Instant) {
+        let busy: Vec<u64> = self.workers.iter().map(|w| w.seat.busy_ns.load(Ordering::Relaxed)).collect();
+        let mut last = self.last_sample.lock();
+        if let Some((t0, b0)) = last.as_ref() {
+            let dt = now.saturating_duration_since(*t0);
+            if dt < UTILISATION_WINDOW {
+                return;
+            }
+            for ((u, b), b0) in self.utilisation.iter().zip(&busy).zip(b0) {
+                let fraction = b.saturating_sub(*b0) as f64 / dt.as_nanos() as f64;
+                u.store(fraction.to_bits(), Ordering::Relaxed);
+            }
+        }
+        *last = Some((now, busy));
+    }
+
+    /// Each worker's busy fraction over the last measured window (0 before the first).
+    pub fn utilisation(&self) -> Vec<f64> {
+        self.utilisation.iter().map(|u| f64::from_bits(u.load(Ordering::Relaxed))).collect()
     }
 
     /// Start a new thread on every worker whose thread has been inside one step for at least

@@ -135,9 +135,9 @@ pub async fn run(
     Ok(())
 }
 
-/// Warns when a scheduler thread stays inside one step or publication for a second or more
-/// (every simulation it carries is frozen meanwhile, and no late step is counted until it
-/// goes on), and says when it goes on.
+/// Every 250 ms: samples the workers' utilisation (admission), replaces a worker thread stuck
+/// for 2 s, warns when a scheduler thread stays inside one step or publication for a second
+/// or more (every simulation it carries is frozen meanwhile), and says when it goes on.
 async fn watch_stuck(registry: Arc<Registry>) {
     const STUCK: Duration = Duration::from_secs(1);
     // Thread name -> when it got stuck.
@@ -145,6 +145,7 @@ async fn watch_stuck(registry: Arc<Registry>) {
     let mut every = tokio::time::interval(Duration::from_millis(250));
     loop {
         every.tick().await;
+        registry.scheduler.sample_utilisation(Instant::now());
         for (thread, d, sims) in registry.scheduler.replace_stuck(crate::scheduler::REPLACE_STUCK_AFTER) {
             tracing::error!(
                 thread = %thread,

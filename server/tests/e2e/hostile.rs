@@ -460,6 +460,42 @@ fn a_new_simulation_goes_to_the_least_loaded_worker() {
     assert_eq!((w0.min(w1), w0.max(w1)), (1.0, 3.0), "worker 0: {w0}, worker 1: {w1}");
 }
 
+/// Issue 16, by default (no `--max-load`): a realtime simulation is refused when its worker's
+/// measured busy fraction plus its estimated share would pass 0.9, instead of making the
+/// worker's simulations late.
+#[test]
+fn a_worker_measured_full_refuses_new_realtime_simulations_by_default() {
+    let server = Server::start("full", &["--workers", "1"]);
+    let light = server.create(&scenario_text("paper-case-1.json"));
+    let mut refused = None;
+    for _ in 0..12 {
+        let (s, v) = server.request("POST", "/v1/sims", Some(&heavy_gait(256, 2000)));
+        match s {
+            201 => {}
+            503 => {
+                refused = Some(v);
+                break;
+            }
+            _ => panic!("{s} {v}"),
+        }
+        // Measured over a second: wait for the worker's figure to include it.
+        std::thread::sleep(Duration::from_millis(2500));
+    }
+    let v = refused.expect("a worker that is full must refuse new realtime simulations");
+    let detail = v["detail"].as_str().unwrap();
+    assert!(detail.contains("busy") && detail.contains("--max-worker-utilisation"), "{detail}");
+    // What runs fits: the light simulation stays on time (loose, beside the other tests).
+    let late0 = server.sim(&light)["late_steps"].as_u64().unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    let late = server.sim(&light)["late_steps"].as_u64().unwrap() - late0;
+    assert!(late <= 40, "{late} late steps of the light simulation in 2 s");
+    // The lockstep clock takes only what is left: admitted.
+    let mut v: serde_json::Value = serde_json::from_str(&heavy_gait(256, 2000)).unwrap();
+    v["clock"] = json!("lockstep");
+    let (s, body) = server.request("POST", "/v1/sims", Some(&v.to_string()));
+    assert_eq!(s, 201, "{body}");
+}
+
 /// Issue 16: admission counted simulations, not their cost: a few 256-link, 2 kHz gait
 /// simulations made every other simulation late.
 #[test]
