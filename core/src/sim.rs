@@ -13,7 +13,7 @@ use crate::scenario::{Scenario, ScenarioError};
 /// substeps, up to [`MAX_REFINEMENT`] times more) while the embedded error estimate of
 /// ROS34PW2 exceeds [`LOCAL_TOLERANCE`]: the quiet parts of a run take one 10 ms substep,
 /// turns and command jumps take more, and the error of the paper cases stays near 1e-5 over
-/// 60 s (see the tests and BENCHMARKS.md). The choice depends on the state only, so runs
+/// 60 s (see the tests and docs/performance-notes.md). The choice depends on the state only, so runs
 /// stay deterministic.
 pub const DEFAULT_SUBSTEPS: u32 = 1;
 

@@ -8,7 +8,7 @@
 //! `epoll_wait` and in waking the rx threads) and then an rx thread, two wake-ups per batch
 //! on a loaded machine. Handing the rx, acc and net runtimes over to the app runtime (two
 //! threads) makes that one wake-up. Measured on the 2-core machine with 500 simulations and
-//! a subscriber of all 25,000 states/s (BENCHMARKS.md): the subscriber's CPU falls by about a
+//! a subscriber of all 25,000 states/s (docs/performance-notes.md): the subscriber's CPU falls by about a
 //! third (0.24-0.30 to 0.16-0.20 cores) and the latency's p99 by a tenth to a fifth.
 //!
 //! The tx runtime stays apart: usmd's control callbacks block while they step and publish

@@ -13,7 +13,7 @@
 //! USM_BENCH_LOWLATENCY=1: Zenoh's LowLatency transport (QoS off) for usmd (through a config
 //! file written here, unless USM_BENCH_ZENOH_CONFIG is given) and for the subscriber; each put
 //! is written to the socket by the thread that puts, with no transmit thread and no dropping
-//! (BENCHMARKS.md has what that costs when a subscriber stops reading).
+//! (docs/performance-notes.md has what that costs when a subscriber stops reading).
 //! USM_BENCH_SECONDS=S: measure over S seconds after the warm-up (default 10; late steps come
 //! in rare bursts, so a longer window estimates their rate better).
 //! USM_BENCH_TIMELINE=1: also print when in the window the late steps fell.

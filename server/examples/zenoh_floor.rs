@@ -1,7 +1,7 @@
 //! The transport's own latency on this machine, without usmd: one process publishes
 //! 8-byte timestamps on a key, another (Zenoh client mode, as the load bench's subscriber)
 //! receives them and prints the p50/p99 of publication-to-callback latency. It is the floor
-//! under `cargo bench -p usm-server --bench load`'s latency figures (BENCHMARKS.md).
+//! under `cargo bench -p usm-server --bench load`'s latency figures (docs/performance-notes.md).
 //!
 //! cargo run --release -p usm-server --example zenoh_floor -- pub tcp/127.0.0.1:17447 500 &
 //! cargo run --release -p usm-server --example zenoh_floor -- sub tcp/127.0.0.1:17447

@@ -259,7 +259,7 @@ impl Failpoints {
 }
 
 /// Zenoh's LowLatency transport does not fragment: a message must fit into one batch (64
-/// KiB with Zenoh's headers). Measured with it (BENCHMARKS.md): a 2000-link robot's 64 KB
+/// KiB with Zenoh's headers). Measured with it (docs/performance-notes.md): a 2000-link robot's 64 KB
 /// state closed the link, a 1500-link robot's 49 KB info reply never arrived, and a
 /// 1000-link robot's 33 KB one did; this keeps a margin below all of them.
 pub const LOWLATENCY_MAX_MESSAGE_BYTES: usize = 32 * 1024;

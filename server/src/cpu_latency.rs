@@ -4,7 +4,7 @@
 //! tools make for their run (rt-tests' `cyclictest` writes 0 by default; tuned's
 //! `latency-performance` profile holds it too), at the price of idle power.
 //!
-//! Why usmd offers it, measured on the 2-core VM of BENCHMARKS.md (its kernel halts an idle
+//! Why usmd offers it, measured on the 2-core VM of docs/performance-notes.md (its kernel halts an idle
 //! vCPU at once, `haltpoll.guest_halt_poll_ns=0`): Zenoh's own publication-to-subscriber
 //! latency drops from a p50 of 214 us to 63 us at 500 messages/s, and at 500 simulations a
 //! step finds warm caches again (the server's CPU drops from 1.15 to 0.86 cores for the

@@ -7,7 +7,7 @@
 //! Bursts ([`Pacing`]): a worker sleeps at least a quantum between two wake-ups and then
 //! steps every simulation due within a coalescing window, so that a step runs up to one
 //! quantum after its deadline and never more than the window before it; the simulated
-//! result depends on neither. Two presets, measured on the 2-core machine (BENCHMARKS.md):
+//! result depends on neither. Two presets, measured on the 2-core machine (docs/performance-notes.md):
 //! - [`Pacing::COARSE`], when idle CPUs may halt (the default): 1 ms quantum, 0.5 ms window.
 //!   Each wake-up after an idle sleep there finds the caches cold (a step costs about 14 us
 //!   instead of 8), and back-to-back puts share Zenoh batches. The first 4 outputs of a burst
@@ -575,7 +575,7 @@ fn run_worker(
         // step the same simulation again at once, while its data is in the caches, until
         // it is back on time or has had CATCH_UP_BATCH steps. Stepping every backlog in
         // deadline order instead costs a cold step each and keeps all of them late for
-        // longer (BENCHMARKS.md: late steps per emulated stall).
+        // longer (docs/performance-notes.md: late steps per emulated stall).
         let mut batch = 1;
         while late && batch < CATCH_UP_BATCH {
             let Some(n) = next else { break };
@@ -591,7 +591,7 @@ fn run_worker(
             // outputs while this worker is behind: catching up after a stall sends bursts
             // that can fill Zenoh's transmit queue, and a put waiting for room there must
             // not slow the catching up (one stall then grew, with every put inline, into a
-            // second of late steps: BENCHMARKS.md).
+            // second of late steps: docs/performance-notes.md).
             let behind = done > deadline + quantum + BEHIND_MARGIN;
             if burst_outputs < publish_inline && !behind {
                 entry.flush();

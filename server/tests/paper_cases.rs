@@ -42,7 +42,7 @@ fn section_4_claims() {
     // configuration 1, with and without joint heading control.
     assert!(max_lateral(c3) < 0.7 * max_lateral(c1), "{} vs {}", max_lateral(c3), max_lateral(c1));
     assert!(max_lateral(c4) < 0.7 * max_lateral(c2), "{} vs {}", max_lateral(c4), max_lateral(c2));
-    // The paper's remark on effort in the initial turn is NOT reproduced (README): over the
+    // The paper's remark on effort in the initial turn is NOT reproduced (docs/validation.md): over the
     // first 20 s the cases without joint heading control spend slightly less.
     let effort = |s: &Summary| s.effort_20s.iter().sum::<f64>();
     assert!(effort(c2) < effort(c1) && effort(c4) < effort(c3));
