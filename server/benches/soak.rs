@@ -179,7 +179,7 @@ fn main() {
         // Churn: five simulations come, the five oldest go.
         for _ in 0..5 {
             let (s, v) = http.json("POST", "/v1/sims", Some(&scenario));
-            expect("create", s, &[201, 503], &mut unexpected);
+            expect("create", s, &[201, 429], &mut unexpected);
             if let Some(id) = v["id"].as_str() {
                 churn.push(id.to_owned());
             }

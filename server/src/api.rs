@@ -94,9 +94,10 @@ impl From<RegistryError> for Problem {
             RegistryError::TooHeavy(field, _) => {
                 Problem::new(StatusCode::UNPROCESSABLE_ENTITY, e.to_string()).field(field)
             }
-            RegistryError::Full(_) | RegistryError::Busy(_) => {
-                Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string())
-            }
+            // Full: the server has no room for this now (429, as for any limit of things at
+            // once: try later or elsewhere); Busy: a step that does not return (503).
+            RegistryError::Full(_) => Problem::new(StatusCode::TOO_MANY_REQUESTS, e.to_string()),
+            RegistryError::Busy(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
             RegistryError::Bus(_) => Problem::new(StatusCode::SERVICE_UNAVAILABLE, e.to_string()),
             // The disk or the recorder failed: the server's problem, not the request's.
             RegistryError::Recording(_) => Problem::new(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()),
@@ -473,7 +474,7 @@ async fn read_body(body: Body, limit: usize) -> Result<Bytes, Response> {
 
 /// Create a simulation from a scenario file (`docs/scenario.md`), sent as it is.
 #[utoipa::path(post, path = "/v1/sims", request_body(content = usm_core::Scenario, description = "a scenario (docs/scenario.md); rules across fields (one value per link, effectors on existing links, `heading` or `link_angles`) are checked by the server: 422 naming the field"),
-    responses((status = 201, body = SimView, headers(("Location" = String, description = "the new simulation"))), (status = 422, description = "a value out of its range or inconsistent with another, or a simulation too heavy for one scheduler worker"), (status = 429, description = "the server's limit of simulations is reached"), (status = 503, description = "the load budget (--max-load) is full, or Zenoh failed")))]
+    responses((status = 201, body = SimView, headers(("Location" = String, description = "the new simulation"))), (status = 422, description = "a value out of its range or inconsistent with another, or a simulation too heavy for one scheduler worker"), (status = 429, description = "the server is full: its limit of simulations, its measured capacity (--max-worker-utilisation) or its load budget (--max-load)"), (status = 503, description = "Zenoh failed")))]
 async fn create_sim(State(st): State<ApiState>, body: Body) -> Response {
     // The content type was checked by `guard` (JSON only).
     let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
@@ -536,7 +537,7 @@ async fn pause_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Respon
     control(&st, &id, Control::Pause)
 }
 
-#[utoipa::path(post, path = "/v1/sims/{id}/resume", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not possible in its state"), (status = 422, description = "too heavy for one scheduler worker at its rate"), (status = 503, description = "the load budget (--max-load) is full")))]
+#[utoipa::path(post, path = "/v1/sims/{id}/resume", params(("id" = String, Path)), responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not possible in its state"), (status = 422, description = "too heavy for one scheduler worker at its rate"), (status = 429, description = "the server is full (--max-worker-utilisation, --max-load)"), (status = 503, description = "inside a step that has not returned")))]
 async fn resume_sim(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     control(&st, &id, Control::Resume)
 }
@@ -605,7 +606,7 @@ async fn step_sim(
 const STEP_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 #[utoipa::path(post, path = "/v1/sims/{id}/real_time_factor", params(("id" = String, Path)), request_body = RateRequest,
-    responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not on the realtime clock"), (status = 422, description = "out of 0.001..=10000, or too heavy for one scheduler worker at that rate"), (status = 503, description = "the load budget (--max-load) is full")))]
+    responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not on the realtime clock"), (status = 422, description = "out of 0.001..=10000, or too heavy for one scheduler worker at that rate"), (status = 429, description = "the server is full (--max-worker-utilisation, --max-load)"), (status = 503, description = "inside a step that has not returned")))]
 async fn set_rate(State(st): State<ApiState>, Path(id): Path<String>, body: Body) -> Response {
     let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
         Ok(b) => b,
@@ -621,7 +622,7 @@ async fn set_rate(State(st): State<ApiState>, Path(id): Path<String>, body: Body
 
 /// `PUT` does what `POST` does (the rate is a property of the simulation).
 #[utoipa::path(put, path = "/v1/sims/{id}/real_time_factor", params(("id" = String, Path)), request_body = RateRequest,
-    responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not on the realtime clock"), (status = 422, description = "out of 0.001..=10000, or too heavy for one scheduler worker at that rate"), (status = 503, description = "the load budget (--max-load) is full")))]
+    responses((status = 200, body = SimView), (status = 404, description = "no such simulation"), (status = 409, description = "not on the realtime clock"), (status = 422, description = "out of 0.001..=10000, or too heavy for one scheduler worker at that rate"), (status = 429, description = "the server is full (--max-worker-utilisation, --max-load)"), (status = 503, description = "inside a step that has not returned")))]
 async fn put_rate(st: State<ApiState>, id: Path<String>, body: Body) -> Response {
     set_rate(st, id, body).await
 }

@@ -60,14 +60,14 @@ pub struct ServeArgs {
     #[arg(long, env = "USMD_HTTP_IDLE_TIMEOUT")]
     pub http_idle_timeout: Option<f64>,
     /// Budget of the running realtime simulations' step time [cores] (default: none): a
-    /// simulation whose measured step cost would take the total past it is refused (503)
+    /// simulation whose measured step cost would take the total past it is refused (429)
     /// instead of making every simulation late. Set it from a measurement of this machine
     /// (the estimates count a simulation's first, dearest steps too).
     #[arg(long, env = "USMD_MAX_LOAD")]
     pub max_load: Option<f64>,
     /// Most a scheduler worker may be busy, measured over the last second, with a new
     /// realtime simulation's estimated share added (default 0.9): past it the simulation is
-    /// refused (503) instead of making that worker's simulations late.
+    /// refused (429) instead of making that worker's simulations late.
     #[arg(long, env = "USMD_MAX_WORKER_UTILISATION")]
     pub max_worker_utilisation: Option<f64>,
     /// Most replays running at once (default 16).

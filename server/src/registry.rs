@@ -229,7 +229,7 @@ pub enum RegistryError {
     /// The simulation's lock is held by a step that does not return (503: try again).
     #[error("{0}")]
     Busy(String),
-    /// The server has no CPU left for this (503): its realtime simulations would get late.
+    /// The server has no CPU left for this (429): its realtime simulations would get late.
     #[error("the server is full: {0}")]
     Full(String),
     #[error("zenoh: {0}")]
@@ -553,7 +553,7 @@ impl Registry {
     /// own share before a change) fits when no worker is too small for it and the running
     /// ones stay within the budget; else the answer says how much it needs and what is left.
     /// `field` is what the client can lower (a refusal of the simulation on its own is the
-    /// request's fault: 422 naming it; a full budget is the server's state: 503). `worker`
+    /// request's fault: 422 naming it; a full server is its state: 429). `worker`
     /// is the one it runs on.
     fn admit(&self, cores: f64, replacing: f64, field: &'static str, worker: usize) -> Result<(), RegistryError> {
         if cores <= 0.0 {

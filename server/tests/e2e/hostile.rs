@@ -472,7 +472,7 @@ fn a_worker_measured_full_refuses_new_realtime_simulations_by_default() {
         let (s, v) = server.request("POST", "/v1/sims", Some(&heavy_gait(256, 2000)));
         match s {
             201 => {}
-            503 => {
+            429 => {
                 refused = Some(v);
                 break;
             }
@@ -508,7 +508,7 @@ fn heavy_simulations_are_refused_when_they_do_not_fit_and_the_others_stay_on_tim
         let (s, v) = server.request("POST", "/v1/sims", Some(&heavy_gait(256, 2000)));
         match s {
             201 => admitted += 1,
-            503 => {
+            429 => {
                 refused = Some(v);
                 break;
             }
