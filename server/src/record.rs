@@ -527,6 +527,16 @@ struct Shared {
 }
 
 impl Shared {
+    /// No lanes yet; `doorbell` wakes the recorder thread.
+    fn new(doorbell: SyncSender<()>) -> Arc<Self> {
+        Arc::new(Self {
+            lanes: Mutex::new(Vec::new()),
+            queued_bytes: std::sync::atomic::AtomicUsize::new(0),
+            stop: std::sync::atomic::AtomicBool::new(false),
+            doorbell,
+        })
+    }
+
     fn ring(&self) {
         let _ = self.doorbell.try_send(());
     }
@@ -543,12 +553,7 @@ pub struct Recorder {
 impl Recorder {
     pub fn start() -> std::io::Result<Arc<Self>> {
         let (doorbell, rx) = sync_channel(1);
-        let shared = Arc::new(Shared {
-            lanes: Mutex::new(Vec::new()),
-            queued_bytes: std::sync::atomic::AtomicUsize::new(0),
-            stop: std::sync::atomic::AtomicBool::new(false),
-            doorbell,
-        });
+        let shared = Shared::new(doorbell);
         let sh = shared.clone();
         let thread = std::thread::Builder::new().name("usm-recorder".into()).spawn(move || run(&sh, &rx))?;
         Ok(Arc::new(Self { shared, thread: Mutex::new(Some(thread)), next_id: std::sync::atomic::AtomicU64::new(1) }))
@@ -900,12 +905,7 @@ mod tests {
     /// A recorder's shared part with no thread yet, and its doorbell.
     fn unstarted() -> (Arc<Shared>, Receiver<()>) {
         let (doorbell, rx) = sync_channel(1);
-        let shared = Arc::new(Shared {
-            lanes: Mutex::new(Vec::new()),
-            queued_bytes: std::sync::atomic::AtomicUsize::new(0),
-            stop: std::sync::atomic::AtomicBool::new(false),
-            doorbell,
-        });
+        let shared = Shared::new(doorbell);
         (shared, rx)
     }
 
@@ -1044,12 +1044,8 @@ mod queue_bytes_tests {
     #[test]
     fn a_queue_full_of_bytes_drops_and_counts() {
         let (doorbell, _rx) = sync_channel(1);
-        let shared = Arc::new(Shared {
-            lanes: Mutex::new(Vec::new()),
-            queued_bytes: std::sync::atomic::AtomicUsize::new(QUEUE_BYTES - 10),
-            stop: std::sync::atomic::AtomicBool::new(false),
-            doorbell,
-        });
+        let shared = Shared::new(doorbell);
+        shared.queued_bytes.store(QUEUE_BYTES - 10, std::sync::atomic::Ordering::Relaxed);
         let lane = Arc::new(Lane::default());
         let mut rec = Recording {
             id: 1,
