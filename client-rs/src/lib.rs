@@ -29,6 +29,7 @@ use std::time::Duration;
 
 use tokio::sync::mpsc;
 use usm_proto::v1;
+use usm_proto::vocab::CommandKind;
 use usm_proto::Message;
 
 pub use usm_proto::v1::{ControlAction, JointCommandKind, SimInfo, State};
@@ -253,12 +254,12 @@ impl Client {
 
     /// Simulations alive on the bus, of every connected server (and replays).
     pub async fn list_sims(&self) -> Result<Vec<String>, ClientError> {
-        self.liveliness(keys::ALL_SIMS, "usm/v1/sims/").await
+        self.liveliness(keys::ALL_SIMS, keys::SIMS_PREFIX).await
     }
 
     /// Servers alive on the bus.
     pub async fn list_servers(&self) -> Result<Vec<String>, ClientError> {
-        self.liveliness(keys::ALL_SERVERS, "usm/v1/servers/").await
+        self.liveliness(keys::ALL_SERVERS, keys::SERVERS_PREFIX).await
     }
 
     async fn subscribe<M: Message + Default + Send + 'static>(&self, key: String) -> Result<Messages<M>, ClientError> {
@@ -323,7 +324,7 @@ impl Client {
     }
 
     async fn put<M: Message>(&self, key: String, m: &M) -> Result<(), ClientError> {
-        if let Some((sim, _)) = key.strip_prefix("usm/v1/sims/").and_then(|r| r.split_once('/')) {
+        if let Some((sim, _)) = keys::parse_sim_key(&key) {
             self.watch(sim).await?;
             self.check(sim)?;
         }
@@ -332,12 +333,13 @@ impl Client {
 
     /// Effector forces f_p [N] (direct mode).
     pub async fn send_effectors(&self, sim: &str, forces_n: &[f64]) -> Result<(), ClientError> {
-        self.put(keys::cmd(sim, "effectors"), &v1::EffectorCommand { forces: forces_n.to_vec() }).await
+        self.put(keys::cmd(sim, CommandKind::Effectors), &v1::EffectorCommand { forces: forces_n.to_vec() }).await
     }
 
     /// Joint setpoints [rad] or torques [N m] (direct mode).
     pub async fn send_joints(&self, sim: &str, kind: JointCommandKind, values: &[f64]) -> Result<(), ClientError> {
-        self.put(keys::cmd(sim, "joints"), &v1::JointCommand { kind: kind as i32, values: values.to_vec() }).await
+        self.put(keys::cmd(sim, CommandKind::Joints), &v1::JointCommand { kind: kind as i32, values: values.to_vec() })
+            .await
     }
 
     /// Forces and joint values at once: one step in lockstep (direct mode).
@@ -353,12 +355,12 @@ impl Client {
             joint_kind: kind as i32,
             joint_values: joint_values.to_vec(),
         };
-        self.put(keys::cmd(sim, "actuation"), &c).await
+        self.put(keys::cmd(sim, CommandKind::Actuation), &c).await
     }
 
     /// The desired CM wrench tau_CM (wrench mode; the server allocates it).
     pub async fn send_wrench(&self, sim: &str, wrench: [f64; 3]) -> Result<(), ClientError> {
-        self.put(keys::cmd(sim, "wrench"), &v1::WrenchCommand { wrench: Some(wrench.into()) }).await
+        self.put(keys::cmd(sim, CommandKind::Wrench), &v1::WrenchCommand { wrench: Some(wrench.into()) }).await
     }
 
     async fn query(&self, key: String, payload: Option<Vec<u8>>, sim: &str) -> Result<Vec<u8>, ClientError> {

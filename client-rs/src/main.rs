@@ -223,5 +223,5 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn print_info(i: &usm_client::SimInfo) {
-    out!("{} step {} t {:.2} s status {}", i.sim_id, i.step, i.time_s, i.status);
+    out!("{} step {} t {:.2} s status {}", i.sim_id, i.step, i.time_s, usm_proto::vocab::status_name_of(i.status));
 }

@@ -37,6 +37,9 @@ pub enum EffectorSource {
     Constant(Vec<f64>),
     /// The CM PD wrench allocated by (32) with these weights.
     Allocated { gains: CmPdGains, weights: Vec<f64> },
+    /// A wrench from outside (a remote CM law: wrench mode) allocated by (32) with these
+    /// weights.
+    Wrench { wrench: [f64; 3], weights: Vec<f64> },
 }
 
 /// Where the joint references come from.
@@ -46,6 +49,10 @@ pub enum JointSource {
     Heading { gain: f64 },
     /// The lateral-undulation gait.
     Gait(Gait),
+    /// Setpoints q* [rad] from outside (direct mode), tracked by the servo (34).
+    Setpoints(Vec<f64>),
+    /// Joint torques u [N m] from outside (direct mode); the servo does not run.
+    Torques(Vec<f64>),
 }
 
 /// The server-side stack of a scenario.
@@ -116,7 +123,52 @@ pub fn joint_heading(gain: f64, heading_ref_rad: f64, heading_rad: f64) -> f64 {
     -gain * wrap_angle(heading_ref_rad - heading_rad)
 }
 
+/// Who closes the loop: the scenario's own stack, or a client that sends a wrench or the
+/// actuation itself (the scenario's `mode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Source {
+    /// The scenario's stack (guidance, CM law, allocation, joint law).
+    #[default]
+    Scenario,
+    /// A client sends the CM wrench; allocation and the scenario's joint law run here.
+    Wrench,
+    /// A client sends effector forces and joint setpoints or torques.
+    Direct,
+}
+
+impl From<crate::scenario::RunMode> for Source {
+    fn from(m: crate::scenario::RunMode) -> Self {
+        match m {
+            crate::scenario::RunMode::Server => Self::Scenario,
+            crate::scenario::RunMode::Wrench => Self::Wrench,
+            crate::scenario::RunMode::Direct => Self::Direct,
+        }
+    }
+}
+
 impl Controller {
+    /// The stack of a scenario when `source` closes the loop: a client's wrench or actuation
+    /// takes the place of the scenario's CM law and allocation (and, for direct, of its
+    /// joint law), starting from zero until the client sends one. Guidance still runs, for
+    /// what the state shows (cross-track error, heading reference).
+    pub fn for_source(s: &Scenario, source: Source) -> Self {
+        let mut c = Self::from_scenario(s);
+        let r = s.effectors.len();
+        match source {
+            Source::Scenario => {}
+            Source::Wrench => {
+                let weights =
+                    s.control.allocation.as_ref().and_then(|a| a.weights.clone()).unwrap_or_else(|| vec![1.0; r]);
+                c.effectors = EffectorSource::Wrench { wrench: [0.0; 3], weights };
+            }
+            Source::Direct => {
+                c.effectors = EffectorSource::Constant(vec![0.0; r]);
+                c.joints = JointSource::Setpoints(vec![0.0; s.link_count().saturating_sub(1)]);
+            }
+        }
+        c
+    }
+
     /// The stack a validated scenario asks for.
     pub fn from_scenario(s: &Scenario) -> Self {
         let c = &s.control;
@@ -188,10 +240,18 @@ impl Controller {
                 out.wrench_requested = tau;
                 out.allocation_condition = condition;
             }
+            EffectorSource::Wrench { wrench: tau, weights } => {
+                let Allocation { forces_n, condition, .. } = allocate(model, t_matrix, weights, *tau);
+                forces.copy_from_slice(&forces_n);
+                out.wrench_requested = *tau;
+                out.allocation_condition = condition;
+            }
         }
         out.wrench_achieved = if r > 0 { wrench(t_matrix, forces) } else { [0.0; 3] };
         out.actuation.joints = match (&self.servo, &self.joints) {
+            (_, JointSource::Torques(u)) => JointDrive::Torque(u.clone()),
             (None, _) => JointDrive::Free,
+            (Some(g), JointSource::Setpoints(q)) => JointDrive::Servo { q_ref: q.clone(), kp: g.kp, kd: g.kd },
             (Some(g), JointSource::Gait(gait)) => JointDrive::Gait { gait: *gait, kp: g.kp, kd: g.kd },
             (Some(g), JointSource::Heading { gain }) => {
                 let q = if *gain != 0.0 { joint_heading(*gain, out.guidance.heading_ref_rad, heading) } else { 0.0 };

@@ -1,4 +1,5 @@
-//! Fixed-step time integration: the Rosenbrock-W method ROS34PW2 (Rang & Angermann 2005;
+//! Time integration over each control step, in substeps that [`crate::sim`] refines by an
+//! embedded error estimate: the Rosenbrock-W method ROS34PW2 (Rang & Angermann 2005;
 //! 4 stages, order 3, L-stable, stiffly accurate, satisfies the Prothero-Robinson
 //! conditions).
 //!

@@ -61,6 +61,24 @@ pub struct Scenario {
     /// chooses the file (its record directory, named by simulation id and UTC time).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub record: Option<bool>,
+    /// What a hosted simulation does when it reaches `duration` (default `finish`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub at_duration: Option<AtDuration>,
+}
+
+/// What a hosted simulation does at the end of its scenario's `duration`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum AtDuration {
+    /// Stop stepping with status `finished` (an event says so, a recording is closed); a
+    /// reset runs it again. What `usmd run` does with the same file.
+    #[default]
+    Finish,
+    /// Pause there (resume runs on past the duration).
+    Pause,
+    /// Run on until stopped.
+    Continue,
 }
 
 /// Who computes a hosted simulation's commands.
@@ -469,6 +487,17 @@ impl Scenario {
     pub fn to_json(&self) -> String {
         // Serialization of plain data with string keys cannot fail.
         serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Steps of `duration` at the scenario's step rate (rounded; at least 1).
+    pub fn duration_steps(&self) -> u64 {
+        let steps = (self.duration * f64::from(self.rates.step_hz)).round();
+        // Validated to at most 1e12 steps; a value that was not saturates.
+        if steps.is_finite() && steps >= 1.0 {
+            steps.min(1e15) as u64
+        } else {
+            1
+        }
     }
 
     /// Number of links n.

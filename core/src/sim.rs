@@ -119,6 +119,15 @@ impl Simulation {
         Ok(Self::from_parts(model, controller, scenario.rates.step_hz, State::initial(scenario)))
     }
 
+    /// Build from a scenario with `source` closing the loop (a client's wrench or actuation
+    /// in place of the scenario's own stack, see [`Controller::for_source`]).
+    pub fn with_source(scenario: &Scenario, source: crate::control::Source) -> Result<Self, ScenarioError> {
+        scenario.validate()?;
+        let model = Arc::new(Model::from_scenario(scenario));
+        let controller = Controller::for_source(scenario, source);
+        Ok(Self::from_parts(model, controller, scenario.rates.step_hz, State::initial(scenario)))
+    }
+
     /// Build from parts; the state must match the model's link count.
     pub fn from_parts(model: Arc<Model>, controller: Controller, step_hz: u32, state: State) -> Self {
         let integrator = Integrator::new(&model);
@@ -190,6 +199,13 @@ impl Simulation {
     pub fn set_state(&mut self, state: State) {
         self.state = state;
         self.next_try = 0;
+        self.evaluate_control();
+    }
+
+    /// Change the stack (a client's new command, a watchdog that takes over); the control
+    /// output is evaluated again for the current state, so that the next step applies it.
+    pub fn update_controller(&mut self, change: impl FnOnce(&mut Controller)) {
+        change(&mut self.controller);
         self.evaluate_control();
     }
 

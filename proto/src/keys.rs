@@ -1,5 +1,8 @@
 //! Zenoh key expressions: part of the product (ARCHITECTURE.md lists them). One module
-//! for the server and the clients, so that they cannot drift apart.
+//! for the server and the clients, so that they cannot drift apart. The names in them
+//! come from [`crate::vocab`].
+
+use crate::vocab::{CommandKind, Topic, CONTROL_SUFFIX, INFO_SUFFIX};
 
 pub const ROOT: &str = "usm/v1";
 
@@ -18,19 +21,19 @@ pub fn sim_root(id: &str) -> String {
     format!("{ROOT}/sims/{id}")
 }
 pub fn state(id: &str) -> String {
-    format!("{ROOT}/sims/{id}/state")
+    Topic::State.key(id)
 }
 pub fn events(id: &str) -> String {
-    format!("{ROOT}/sims/{id}/events")
+    Topic::Events.key(id)
 }
-pub fn cmd(id: &str, kind: &str) -> String {
-    format!("{ROOT}/sims/{id}/cmd/{kind}")
+pub fn cmd(id: &str, kind: CommandKind) -> String {
+    kind.topic().key(id)
 }
 pub fn info(id: &str) -> String {
-    format!("{ROOT}/sims/{id}/info")
+    format!("{ROOT}/sims/{id}/{INFO_SUFFIX}")
 }
 pub fn control(id: &str) -> String {
-    format!("{ROOT}/sims/{id}/control")
+    format!("{ROOT}/sims/{id}/{CONTROL_SUFFIX}")
 }
 pub fn server(id: &str) -> String {
     format!("{ROOT}/servers/{id}")
@@ -41,10 +44,14 @@ pub const ALL_INFO: &str = "usm/v1/sims/*/info";
 pub const ALL_CONTROL: &str = "usm/v1/sims/*/control";
 pub const ALL_SERVERS: &str = "usm/v1/servers/*";
 pub const ALL_SIMS: &str = "usm/v1/sims/*";
+/// What precedes a simulation id in its keys (and its liveliness token).
+pub const SIMS_PREFIX: &str = "usm/v1/sims/";
+/// What precedes a server id in its liveliness token.
+pub const SERVERS_PREFIX: &str = "usm/v1/servers/";
 
 /// `usm/v1/sims/{id}/{rest}` -> (id, rest).
 pub fn parse_sim_key(key: &str) -> Option<(&str, &str)> {
-    let rest = key.strip_prefix("usm/v1/sims/")?;
+    let rest = key.strip_prefix(SIMS_PREFIX)?;
     rest.split_once('/')
 }
 
@@ -66,6 +73,28 @@ pub fn zenoh_error_text(text: &str) -> &str {
         }
     }
     text
+}
+
+#[cfg(test)]
+mod prefix_tests {
+    use super::*;
+
+    #[test]
+    fn the_written_out_keys_agree_with_the_built_ones() {
+        assert_eq!(format!("{SIMS_PREFIX}x-1"), sim_root("x-1"));
+        assert_eq!(format!("{SERVERS_PREFIX}x"), server("x"));
+        for all in [ALL_COMMANDS, ALL_INFO, ALL_CONTROL, ALL_SIMS] {
+            assert!(all.starts_with(SIMS_PREFIX), "{all}");
+        }
+        assert_eq!(ALL_INFO, info("*"));
+        assert_eq!(ALL_CONTROL, control("*"));
+        assert_eq!(ALL_SIMS, sim_root("*"));
+        assert_eq!(ALL_SERVERS, server("*"));
+        assert_eq!(ALL_COMMANDS, format!("{SIMS_PREFIX}*/cmd/*"));
+        for k in crate::vocab::CommandKind::ALL {
+            assert!(cmd("a", k).starts_with(&ALL_COMMANDS.replace('*', "a")[..ALL_COMMANDS.len() - 1]));
+        }
+    }
 }
 
 #[cfg(test)]

@@ -17,6 +17,7 @@ pub use prost::Message;
 
 pub mod keys;
 pub mod runtime;
+pub mod vocab;
 
 use usm_core::sim::StepError;
 

@@ -13,7 +13,7 @@ import argparse
 import pathlib
 import sys
 
-from . import read_recording
+from .recordings import read_recording
 
 
 def plot(recording: str, out: str = ".") -> list[pathlib.Path]:

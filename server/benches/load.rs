@@ -208,8 +208,10 @@ fn run(n: usize, subscribe: bool) -> Figures {
     }
     let agent: ureq::Agent = ureq::Agent::config_builder().http_status_as_error(false).build().into();
     let base = format!("http://127.0.0.1:{http_port}");
-    let scenario =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/paper-case-1.json")).unwrap();
+    // The simulations run for the whole measurement, past the scenario's 60 s.
+    let scenario = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/paper-case-1.json"))
+        .unwrap()
+        .replacen("\"duration\"", "\"at_duration\": \"continue\", \"duration\"", 1);
     for _ in 0..n {
         let r =
             agent.post(format!("{base}/v1/sims")).header("content-type", "application/json").send(&scenario).unwrap();

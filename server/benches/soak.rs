@@ -113,7 +113,12 @@ fn main() {
     let seconds = env_or("USM_SOAK_SECONDS", 1800);
     let sims = env_or("USM_SOAK_SIMS", 400);
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let scenario = std::fs::read_to_string(root.join("scenarios/paper-case-1.json")).unwrap();
+    // The base load runs for the whole soak, past the scenario's 60 s.
+    let scenario = std::fs::read_to_string(root.join("scenarios/paper-case-1.json")).unwrap().replacen(
+        "\"duration\"",
+        "\"at_duration\": \"continue\", \"duration\"",
+        1,
+    );
     let record_dir = std::env::temp_dir().join(format!("usm-soak-{}", std::process::id()));
     std::fs::create_dir_all(&record_dir).unwrap();
     let http_port = free_port();

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use usm_core::{Scenario, Simulation, StepError};
 
-use crate::hosted::{Hosted, Status};
+use crate::hosting::{Hosted, Status};
 
 /// Per-run figures printed after a batch run.
 #[derive(Debug, Clone, PartialEq)]
@@ -79,7 +79,7 @@ pub enum RunError {
     #[error("{0}")]
     Fault(String),
     #[error(transparent)]
-    Record(#[from] crate::record::RecordError),
+    Record(#[from] crate::recording::RecordError),
     #[error("recording: {0}")]
     Close(String),
     #[error("writing the CSV: {0}")]
@@ -148,19 +148,21 @@ pub fn run(
     hosted_scenario.mode = Some(usm_core::scenario::RunMode::Server);
     hosted_scenario.clock = Some(usm_core::scenario::ClockMode::Fast);
     hosted_scenario.record = None;
+    // The run's length is its own (`--duration`), not the scenario's.
+    hosted_scenario.at_duration = Some(usm_core::scenario::AtDuration::Continue);
     let mut host = Hosted::new(BATCH_SIM_ID.to_owned(), hosted_scenario)?;
     let recorder = match record {
         Some(path) => {
-            let info = crate::record::SessionInfo {
+            let info = crate::recording::SessionInfo {
                 sim_id: BATCH_SIM_ID.to_owned(),
                 server_id: "run".into(),
                 scenario_json: host.scenario.to_json(),
                 step_hz: host.sim().step_hz(),
             };
-            let file = crate::record::SessionFile::create(path, &info, host.sim().model().clone())?;
-            let recorder = crate::record::Recorder::start().map_err(RunError::Io)?;
+            let file = crate::recording::SessionFile::create(path, &info, host.sim().model().clone())?;
+            let recorder = crate::recording::Recorder::start().map_err(RunError::Io)?;
             // Batch runs wait for the recorder instead of dropping messages.
-            host.start_recording(recorder.attach_blocking(file)?);
+            host.start_recording(Box::new(recorder.attach_blocking(file)?));
             let ev = host.event(usm_proto::v1::EventKind::Created, format!("batch run of {:?}", scenario.name), "");
             host.record_event(&ev);
             Some(recorder)

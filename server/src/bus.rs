@@ -5,6 +5,9 @@
 //! registry. A key for a simulation this server does not host is answered only when no
 //! live server could host it (its id names this server or an unknown one), so that several
 //! connected servers do not answer for each other.
+//!
+//! Owns the Zenoh declarations of the server; never holds a simulation's lock for longer
+//! than a bounded wait, never steps a simulation (step requests go to the scheduler).
 
 use std::sync::Arc;
 
@@ -12,7 +15,9 @@ use usm_proto::v1::{self, ControlAction, EventKind};
 use usm_proto::Message;
 use zenoh::Wait;
 
-use crate::hosted::{CommandKind, StepOutput};
+use usm_proto::vocab::{CommandKind, Topic};
+
+use crate::hosting::StepOutput;
 use crate::keys;
 use crate::registry::{Control, Registry};
 
@@ -62,7 +67,7 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
         .callback(move |sample| {
             let key = sample.key_expr().as_str().to_owned();
             let Some((sim_id, rest)) = keys::parse_sim_key(&key) else { return };
-            let kind = rest.strip_prefix("cmd/").and_then(CommandKind::from_suffix);
+            let kind = Topic::from_suffix(rest).and_then(Topic::command);
             let payload = sample.payload().to_bytes();
             match (r.get(sim_id), kind) {
                 (Some(entry), Some(kind)) => {
@@ -84,12 +89,8 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
                 (Some(entry), None) => {
                     let ev = {
                         let Some(mut h) = entry.hosted.try_lock_for(crate::registry::COMMAND_LOCK_WAIT) else { return };
-                        h.commands_rejected += 1;
-                        h.event(
-                            EventKind::CommandRejected,
-                            format!("unknown command key {rest:?}: use cmd/effectors, cmd/joints, cmd/actuation or cmd/wrench"),
-                            &key,
-                        )
+                        let known: Vec<&str> = CommandKind::ALL.iter().map(|k| k.topic().suffix()).collect();
+                        h.reject_command(format!("unknown command key {rest:?}: use {}", known.join(", ")), &key)
                     };
                     entry.publish_event(ev);
                 }
@@ -181,7 +182,7 @@ pub fn declare(reg: &Arc<Registry>) -> anyhow::Result<BusHandles> {
         .history(true)
         .callback(move |sample| {
             let key = sample.key_expr().as_str();
-            let Some(id) = key.strip_prefix("usm/v1/servers/") else { return };
+            let Some(id) = key.strip_prefix(keys::SERVERS_PREFIX) else { return };
             let mut live = r.live_servers.write();
             match sample.kind() {
                 zenoh::sample::SampleKind::Put => {

@@ -199,10 +199,10 @@ impl Default for Limits {
 
 impl Limits {
     /// The recording limits as the recorder takes them.
-    pub fn recording(&self) -> crate::record::RecordingLimits {
-        crate::record::RecordingLimits {
+    pub fn recording(&self) -> crate::recording::RecordingLimits {
+        crate::recording::RecordingLimits {
             max_bytes: self.max_recording_bytes,
-            max_span_ns: crate::hosted::seconds(self.max_recording_s).as_nanos().try_into().unwrap_or(u64::MAX),
+            max_span_ns: crate::hosting::seconds(self.max_recording_s).as_nanos().try_into().unwrap_or(u64::MAX),
         }
     }
 }
@@ -259,9 +259,8 @@ impl Failpoints {
 }
 
 /// Zenoh's LowLatency transport does not fragment: a message must fit into one batch (64
-/// KiB with Zenoh's headers). Measured with it (docs/performance-notes.md): a 2000-link robot's 64 KB
-/// state closed the link, a 1500-link robot's 49 KB info reply never arrived, and a
-/// 1000-link robot's 33 KB one did; this keeps a margin below all of them.
+/// KiB with Zenoh's headers), and larger ones closed the link or were lost when we tried
+/// (docs/performance-notes.md, the LowLatency section); this keeps a margin below them.
 pub const LOWLATENCY_MAX_MESSAGE_BYTES: usize = 32 * 1024;
 
 /// Whether a Zenoh config turns the LowLatency transport on.

@@ -125,8 +125,8 @@ fn real_main() -> anyhow::Result<()> {
             rt.shutdown_timeout(std::time::Duration::from_secs(2));
         }
         Command::Run { from: Some(file), .. } => {
-            let rec = usm_server::session_file::RecordedSession::read(&file)?;
-            let report = usm_server::resim::resimulate(&rec)?;
+            let rec = usm_server::recording::reader::RecordedSession::read(&file)?;
+            let report = usm_server::recording::resim::resimulate(&rec)?;
             out!("{report}");
             if !report.matches() {
                 std::process::exit(1);
@@ -135,7 +135,7 @@ fn real_main() -> anyhow::Result<()> {
         Command::Recover { file, output } => {
             let output = output.unwrap_or_else(|| file.with_extension("recovered.mcap"));
             anyhow::ensure!(output != file, "--output must differ from the input file");
-            let r = usm_server::session_file::recover(&file, &output)?;
+            let r = usm_server::recording::reader::recover(&file, &output)?;
             out!("recovered {} messages into {}", r.messages, output.display());
             match r.damage {
                 Some(d) => out!("the input ended with damage after them: {d}"),

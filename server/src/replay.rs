@@ -26,7 +26,7 @@ use usm_proto::Message;
 use zenoh::Wait;
 
 use crate::keys;
-use crate::session_file::{usm_metadata, Cursor, CursorMessage, SessionFileError};
+use crate::recording::reader::{usm_metadata, Cursor, CursorMessage, SessionFileError};
 
 /// Topics replayed when none are chosen: what live subscribers watch.
 pub const DEFAULT_TOPICS: [&str; 2] = ["state", "events"];
@@ -555,7 +555,7 @@ fn run(
             // The end of the file.
             if let Some(lap_ns) = lap_ns {
                 // The next lap starts a whole lap (span plus one mean gap) after this one.
-                let next_lap = lap_started + crate::hosted::seconds(lap_ns as f64 * 1e-9 / c.rate);
+                let next_lap = lap_started + crate::hosting::seconds(lap_ns as f64 * 1e-9 / c.rate);
                 if Instant::now() < next_lap {
                     s.wake.wait_until(&mut c, next_lap);
                     continue;
@@ -582,7 +582,7 @@ fn run(
                 b
             }
         };
-        let due = t0 + crate::hosted::seconds((o.log_time_ns - log0) as f64 * 1e-9 / rate);
+        let due = t0 + crate::hosting::seconds((o.log_time_ns - log0) as f64 * 1e-9 / rate);
         if due > Instant::now() {
             // Woken early by a control request: re-evaluate.
             pending = Some((o, key_index, kind));
@@ -598,7 +598,7 @@ fn run(
                     st.sim_id = sim_id.to_owned();
                     st.replay_id = replay_id.to_owned();
                     st.status = SimStatus::Replay as i32;
-                    st.publish_time_ns = i64::try_from(crate::record::wall_ns()).unwrap_or(i64::MAX);
+                    st.publish_time_ns = i64::try_from(crate::hosting::clock::wall_ns()).unwrap_or(i64::MAX);
                     st.encode_to_vec()
                 }
                 Err(_) => o.data,

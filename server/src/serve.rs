@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 
-use crate::api::{router, ApiState};
 use crate::config::{PacingChoice, ServeConfig};
+use crate::http::{router, ApiState};
 use crate::registry::Registry;
 use crate::scheduler::{Pacing, Scheduler};
 
@@ -29,7 +29,7 @@ pub async fn run(
     // Held until this function returns: the request ends with the server.
     let cpu_latency = match config.cpu_latency_us {
         Some(us) => {
-            let req = crate::cpu_latency::hold(us)?;
+            let req = crate::scheduler::cpu_latency::hold(us)?;
             tracing::info!(latency_us = req.latency_us, "holding a CPU latency request");
             Some(req)
         }
@@ -58,13 +58,13 @@ pub async fn run(
         (Some(PacingChoice::Coarse), _) | (None, None) => Pacing::COARSE,
     };
     tracing::debug!(?pacing, "scheduler pacing");
-    let scheduler = Scheduler::new(config.workers, pacing).context("starting the scheduler")?;
-    let recorder = crate::record::Recorder::start().context("starting the recorder")?;
+    let scheduler = Arc::new(Scheduler::new(config.workers, pacing).context("starting the scheduler")?);
+    let recorder = crate::recording::Recorder::start().context("starting the recorder")?;
     let mut registry = Registry::new(
         config.server_id.clone(),
         limits,
         session.clone(),
-        scheduler,
+        scheduler.clone(),
         recorder.clone(),
         config.record_dir.clone(),
     );
@@ -83,25 +83,31 @@ pub async fn run(
     if config.demo {
         for (name, json) in DEMO_SCENARIOS {
             let reg = registry.clone();
-            match tokio::task::spawn_blocking(move || reg.create(json)).await {
+            // A demo runs until stopped, past the paper's 60 s.
+            let demo = move || {
+                let mut scenario = usm_core::Scenario::from_json(json)?;
+                scenario.at_duration = Some(usm_core::scenario::AtDuration::Continue);
+                reg.create_from(scenario)
+            };
+            match tokio::task::spawn_blocking(demo).await {
                 Ok(Ok(e)) => tracing::info!(sim = %e.id, "demo {name}"),
                 Ok(Err(e)) => tracing::error!("demo {name}: {e}"),
                 Err(e) => tracing::error!("demo {name}: {e}"),
             }
         }
     }
-    let watch = tokio::spawn(watch_stuck(registry.clone()));
+    let watch = tokio::spawn(watch_stuck(scheduler.clone()));
     let app = router(ApiState {
         registry: registry.clone(),
         api_token: config.api_token.clone(),
         allowed_hosts: Arc::new(config.allowed_hosts.clone()),
         downloads: Arc::new(tokio::sync::Semaphore::new(limits.max_downloads)),
     });
-    let timeout = crate::hosted::seconds(config.shutdown_timeout_s);
-    let listener = crate::http_listener::BoundedListener::new(
+    let timeout = crate::hosting::seconds(config.shutdown_timeout_s);
+    let listener = crate::http::listener::BoundedListener::new(
         listener,
         limits.max_connections,
-        crate::hosted::seconds(limits.http_idle_s).max(Duration::from_millis(100)),
+        crate::hosting::seconds(limits.http_idle_s).max(Duration::from_millis(100)),
     );
     // Graceful, but bounded: after the signal, connections still open after the shutdown
     // timeout (a download nobody reads) do not hold the recordings' closing back.
@@ -121,8 +127,8 @@ pub async fn run(
     }
     tracing::info!("shutting down");
     watch.abort();
-    let reg = registry.clone();
-    tokio::task::spawn_blocking(move || reg.scheduler.stop(timeout)).await.ok();
+    let workers = scheduler.clone();
+    tokio::task::spawn_blocking(move || workers.stop(timeout)).await.ok();
     // Every open recording gets its summary and index before the process exits.
     let rec = recorder.clone();
     tokio::task::spawn_blocking(move || rec.stop(timeout)).await.ok();
@@ -138,15 +144,15 @@ pub async fn run(
 /// Every 250 ms: samples the workers' utilisation (admission), replaces a worker thread stuck
 /// for 2 s, warns when a scheduler thread stays inside one step or publication for a second
 /// or more (every simulation it carries is frozen meanwhile), and says when it goes on.
-async fn watch_stuck(registry: Arc<Registry>) {
+async fn watch_stuck(scheduler: Arc<Scheduler>) {
     const STUCK: Duration = Duration::from_secs(1);
     // Thread name -> when it got stuck.
     let mut warned: BTreeMap<String, Instant> = BTreeMap::new();
     let mut every = tokio::time::interval(Duration::from_millis(250));
     loop {
         every.tick().await;
-        registry.scheduler.sample_utilisation(Instant::now());
-        for (thread, d, sims) in registry.scheduler.replace_stuck(crate::scheduler::REPLACE_STUCK_AFTER) {
+        scheduler.sample_utilisation(Instant::now());
+        for (thread, d, sims) in scheduler.replace_stuck(crate::scheduler::REPLACE_STUCK_AFTER) {
             tracing::error!(
                 thread = %thread,
                 "stuck for {:.1} s in one step or publication: a new thread takes over its {sims} simulation(s); \
@@ -155,7 +161,7 @@ async fn watch_stuck(registry: Arc<Registry>) {
             );
             warned.remove(&thread);
         }
-        let stuck = registry.scheduler.stuck(STUCK);
+        let stuck = scheduler.stuck(STUCK);
         for (thread, d) in &stuck {
             if !warned.contains_key(thread) {
                 warned.insert(thread.clone(), Instant::now().checked_sub(*d).unwrap_or_else(Instant::now));

@@ -20,7 +20,7 @@ import sys
 import time
 import urllib.request
 
-from test_recordings import USMD, free_port
+from harness import USMD, free_port
 
 HERE = pathlib.Path(__file__).resolve().parent / "conformance"
 TOKEN = "conformance-token"

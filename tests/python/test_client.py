@@ -17,27 +17,11 @@ import pytest
 
 import usm_client
 from usm_client import Client, ClientError, pb
-from test_recordings import ROOT, USMD, Server, free_port
+from harness import ROOT, USMD, Server, free_port, paper_case
 
 
 def scenario(**extra) -> dict:
-    s = json.loads((ROOT / "scenarios" / "paper-case-1.json").read_text())
-    s.update(extra)
-    return s
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("rec"))
-    yield s
-    s.stop(15)
-
-
-@pytest.fixture
-def client(server):
-    c = Client(connect=[server.zenoh], http=server.http, timeout=5.0)
-    yield c
-    c.close()
+    return paper_case(1, **extra)
 
 
 def test_discovery_state_commands_and_control(client):
@@ -278,3 +262,28 @@ def test_every_public_python_client_method_is_called_by_a_test():
     names |= {n for n in usm_client.__all__ if inspect.isfunction(getattr(usm_client, n))}
     missing = sorted(n for n in names if not re.search(r"[.\s(]" + n + r"\(", text))
     assert not missing, f"public methods no test calls: {missing}"
+
+
+def test_the_vocabulary_is_the_servers(server, client):
+    """usm_client.vocab is generated from usm-proto; the server's REST keys and the
+    protobuf enums say the same."""
+    import urllib.request
+
+    from usm_client import vocab
+
+    sim = client.create(scenario())
+    with urllib.request.urlopen(f"{server.http}/v1/sims/{sim}", timeout=5) as r:
+        keys = json.load(r)["keys"]
+    listed = set(keys.values())
+    for suffix in vocab.TOPICS:
+        assert f"{vocab.SIMS}/{sim}/{suffix}" in listed, (suffix, keys)
+    for suffix in (vocab.INFO, vocab.CONTROL):
+        assert f"{vocab.SIMS}/{sim}/{suffix}" in listed
+    assert set(vocab.COMMANDS.values()) <= set(vocab.TOPICS)
+    for value, name in vocab.STATUS_NAMES.items():
+        assert pb.SimStatus.Name(value) == "SIM_STATUS_" + name.upper()
+    for value, name in vocab.CONTROL_ACTIONS.items():
+        assert pb.ControlAction.Name(value).endswith(name.upper()), (value, name)
+    info = client.info(sim)
+    assert vocab.STATUS_NAMES[info.status] == "running"
+    client.delete(sim)

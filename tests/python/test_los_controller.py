@@ -5,7 +5,7 @@ import json
 import time
 
 from usm_client import Client
-from test_recordings import ROOT, Server
+from harness import ROOT, Server
 
 
 def test_numpy_stack_in_lockstep_matches_the_server_side_run(tmp_path):

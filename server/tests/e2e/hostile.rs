@@ -122,7 +122,8 @@ fn absurd_hosting_numbers_get_a_clear_error_never_a_panic() {
 fn a_huge_step_request_stalls_nothing_and_pause_cancels_it() {
     let server = Server::start("bigstep", &["--workers", "1"]);
     let z = client(&[&server.zenoh]);
-    let stepped = server.create(&scenario_text("paper-case-1.json"));
+    // Steps well past its duration: it runs on there.
+    let stepped = server.create(&scenario_with("paper-case-1.json", json!({"at_duration": "continue"})));
     let other = server.create(&scenario_text("paper-case-2.json"));
     let (s, v) = server.request("POST", &format!("/v1/sims/{stepped}/pause"), None);
     assert_eq!(s, 200, "{v}");

@@ -135,7 +135,7 @@ fn a_lockstep_direct_session_is_recorded_and_resimulated_bit_for_bit() {
             assert!(m.publish_time > 1_700_000_000_000_000_000, "publish time is wall time");
         }
     }
-    let meta = usm_server::session_file::RecordedSession::read(&path).unwrap();
+    let meta = usm_server::recording::reader::RecordedSession::read(&path).unwrap();
     let (json, session) = meta.usm_session().unwrap();
     assert!(json.contains("\"direct\""));
     assert_eq!(session["server_version"], env!("CARGO_PKG_VERSION"));
@@ -167,7 +167,7 @@ fn a_lockstep_direct_session_is_recorded_and_resimulated_bit_for_bit() {
 fn rewrite_with(src: &Path, dst: &Path, mut edit: impl FnMut(&str, &[u8]) -> Option<Vec<u8>>) {
     let bytes = std::fs::read(src).unwrap();
     let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
-    let rec = usm_server::session_file::RecordedSession::read(src).unwrap();
+    let rec = usm_server::recording::reader::RecordedSession::read(src).unwrap();
     for (name, m) in &rec.metadata {
         w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: m.clone() }).unwrap();
     }
@@ -212,7 +212,7 @@ fn a_realtime_session_with_watchdog_trips_resimulates_exactly() {
     let (code, out, err) = usmd(&["run", "--from", path.to_str().unwrap()]);
     assert_eq!(code, 0, "{out}{err}");
     assert!(out.contains("match bit for bit"), "{out}");
-    let rec = usm_server::session_file::RecordedSession::read(&path).unwrap();
+    let rec = usm_server::recording::reader::RecordedSession::read(&path).unwrap();
     let trips = rec
         .messages
         .iter()
@@ -240,13 +240,13 @@ fn sigterm_closes_recordings_and_a_killed_recording_is_recoverable() {
     let mut server = Server::start("kill", &["--record-dir", dir.to_str().unwrap()]);
     server.create(&scenario_with("paper-case-1.json", json!({"record": true})));
     std::thread::sleep(Duration::from_millis(1500));
-    let killed_at = usm_server::record::wall_ns();
+    let killed_at = usm_server::hosting::clock::wall_ns();
     server.child.kill().unwrap();
     server.child.wait().unwrap();
     let path = only_file(&dir);
     let bytes = std::fs::read(&path).unwrap();
     assert!(mcap::read::Summary::read(&bytes).is_err() || mcap::read::Summary::read(&bytes).unwrap().is_none());
-    let rec = usm_server::session_file::RecordedSession::read(&path).unwrap();
+    let rec = usm_server::recording::reader::RecordedSession::read(&path).unwrap();
     let last = rec.messages.iter().map(|m| m.publish_time_ns).max().unwrap();
     assert!(
         killed_at - last < 1_000_000_000,
@@ -535,7 +535,10 @@ fn a_full_disk_stops_the_recording_with_a_status_an_event_and_a_readable_file() 
     let _fs = Tmpfs::mount(&dir, "192k");
     let server = Server::start("full", &["--record-dir", dir.to_str().unwrap()]);
     let z = client(&[&server.zenoh]);
-    let id = server.create(&scenario_with("paper-case-1.json", json!({"clock": "fast", "real_time_factor": 1.0})));
+    let id = server.create(&scenario_with(
+        "paper-case-1.json",
+        json!({"clock": "fast", "real_time_factor": 1.0, "at_duration": "continue"}),
+    ));
     let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
     std::thread::sleep(Duration::from_millis(300));
     let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/start"), None);
@@ -551,7 +554,7 @@ fn a_full_disk_stops_the_recording_with_a_status_an_event_and_a_readable_file() 
     assert!(text.lines().any(|l| l == "usm_recording_failures_total 1"), "{text}");
     // What was written before the disk filled up is readable.
     let path = only_file(&dir);
-    let rec = usm_server::session_file::RecordedSession::read(&path).unwrap();
+    let rec = usm_server::recording::reader::RecordedSession::read(&path).unwrap();
     assert!(rec.messages.len() > 10, "{} messages readable", rec.messages.len());
     // A new recording on a disk with room again works (the old file removed).
     std::fs::remove_file(&path).unwrap();
@@ -571,7 +574,7 @@ fn a_recording_at_its_limit_is_closed_with_an_event() {
     let dir = scratch("limit");
     let server = Server::start("lim", &["--record-dir", dir.to_str().unwrap(), "--max-recording-bytes", "200000"]);
     let z = client(&[&server.zenoh]);
-    let id = server.create(&scenario_with("paper-case-1.json", json!({"clock": "fast"})));
+    let id = server.create(&scenario_with("paper-case-1.json", json!({"clock": "fast", "at_duration": "continue"})));
     let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
     std::thread::sleep(Duration::from_millis(300));
     let (s, v) = server.request("POST", &format!("/v1/sims/{id}/recording/start"), None);
@@ -743,7 +746,7 @@ fn mutated_recordings_never_panic_the_reader() {
             }
         }
         std::fs::write(&path, &b).unwrap();
-        match usm_server::session_file::RecordedSession::read(&path) {
+        match usm_server::recording::reader::RecordedSession::read(&path) {
             Ok(_) => read += 1,
             Err(e) => {
                 assert!(!e.to_string().is_empty());
@@ -767,13 +770,13 @@ fn kill_9_under_load_loses_at_most_a_second_of_each_recording() {
         server.create(&scenario_with("paper-case-1.json", json!({"record": true})));
     }
     std::thread::sleep(Duration::from_millis(2500));
-    let killed_at = usm_server::record::wall_ns();
+    let killed_at = usm_server::hosting::clock::wall_ns();
     server.child.kill().unwrap();
     server.child.wait().unwrap();
     let files: Vec<PathBuf> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
     assert_eq!(files.len(), 5, "{files:?}");
     for path in files {
-        let rec = usm_server::session_file::RecordedSession::read(&path).unwrap();
+        let rec = usm_server::recording::reader::RecordedSession::read(&path).unwrap();
         let last = rec.messages.iter().map(|m| m.publish_time_ns).max().unwrap();
         let lost_ms = (killed_at - last) / 1_000_000;
         assert!(lost_ms < 1000, "{}: last readable message {lost_ms} ms before the kill", path.display());
@@ -841,4 +844,61 @@ fn a_replay_reads_its_file_as_it_goes_in_memory_that_does_not_grow_with_it() {
     assert!(grown_mb < 40, "usmd grew by {grown_mb} MB replaying a {} MB file", size / 1_000_000);
     let (s, _) = server.request("DELETE", &format!("/v1/replays/{id}"), None);
     assert_eq!(s, 204);
+}
+
+/// Issue 17: a scenario's `duration` was ignored by `usmd serve`. Now a hosted simulation
+/// finishes there (status, event, its recording closed and complete), exactly at the step
+/// `usmd run` ends at; a reset runs it again; `at_duration` pauses there or runs on.
+#[test]
+fn a_hosted_simulation_finishes_at_its_duration_with_its_recording_closed() {
+    let dir = scratch("duration");
+    let server = Server::start("dur", &["--record-dir", dir.to_str().unwrap()]);
+    let z = client(&[&server.zenoh]);
+    let scenario = scenario_with("paper-case-1.json", json!({"clock": "fast", "duration": 2.0, "record": true}));
+    let id = server.create(&scenario);
+    let events: Sub<v1::Event> = Sub::new(&z, &format!("usm/v1/sims/{id}/events"));
+    assert!(eventually(T, || server.sim(&id)["status"] == "finished"), "{}", server.sim(&id));
+    let v = server.sim(&id);
+    assert_eq!(v["step"], 200, "{v}");
+    assert!(v["recording"].is_null(), "{v}");
+    std::thread::sleep(Duration::from_millis(300));
+    assert_eq!(server.sim(&id)["step"], 200, "no step after the end");
+    // The file is complete and ends with the finish.
+    let path = only_file(&dir);
+    assert!(eventually(T, || mcap::read::Summary::read(&std::fs::read(&path).unwrap()).ok().flatten().is_some()));
+    let rec = usm_server::recording::reader::RecordedSession::read(&path).unwrap();
+    let last_event = rec
+        .messages
+        .iter()
+        .filter(|m| m.topic.ends_with("/events"))
+        .map(|m| v1::Event::decode(m.data.as_slice()).unwrap())
+        .find(|e| e.kind == EventKind::Finished as i32)
+        .expect("a finished event in the file");
+    assert_eq!((last_event.step, last_event.key.as_str()), (200, "duration"));
+    // The batch runner's last row of the same file is the same step.
+    let (code, out, err) = usmd(&["run", "--from", path.to_str().unwrap()]);
+    assert_eq!(code, 0, "{out}{err}");
+    // Stepping a finished simulation says why; a reset runs it again.
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/step?steps=1"), None);
+    assert_eq!(s, 409, "{v}");
+    assert!(v["detail"].as_str().unwrap().contains("finished"), "{v}");
+    let (s, v) = server.request("POST", &format!("/v1/sims/{id}/reset"), None);
+    assert_eq!((s, v["status"].as_str()), (200, Some("running")), "{v}");
+    let _ = events.wait_for(T, |e| e.kind == EventKind::Finished as i32);
+    assert!(eventually(T, || server.sim(&id)["status"] == "finished"));
+
+    // Pause there, then resume past it; or run on.
+    let paused = server
+        .create(&scenario_with("paper-case-1.json", json!({"clock": "fast", "duration": 1.0, "at_duration": "pause"})));
+    assert!(eventually(T, || server.sim(&paused)["status"] == "paused"));
+    assert_eq!(server.sim(&paused)["step"], 100);
+    let (s, _) = server.request("POST", &format!("/v1/sims/{paused}/resume"), None);
+    assert_eq!(s, 200);
+    assert!(eventually(T, || server.sim(&paused)["step"].as_u64().unwrap() > 150));
+    let on = server.create(&scenario_with(
+        "paper-case-1.json",
+        json!({"clock": "fast", "duration": 1.0, "at_duration": "continue"}),
+    ));
+    assert!(eventually(T, || server.sim(&on)["step"].as_u64().unwrap() > 300));
+    assert_eq!(server.sim(&on)["status"], "running");
 }

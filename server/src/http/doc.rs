@@ -1,11 +1,62 @@
 //! The OpenAPI document of the REST API as this server answers it: the operations declared
-//! on the handlers (`api.rs`), then what every operation of a kind can also answer (problem
+//! on the handlers (`sims.rs`, `recordings.rs`, `replays.rs`, `meta.rs`), then what every operation of a kind can also answer (problem
 //! details for each error status), the bearer token when one is configured, and this
 //! server's limits in the scenario schema (generated from the core's types). No I/O.
 
+use axum::extract::State;
+use axum::Json;
 use serde_json::{json, Value};
+use utoipa::OpenApi;
 
+use super::common::{ApiState, Problem};
+use super::{meta, recordings, replays, sims};
 use crate::config::Limits;
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "usm-sim API", description = "Create and steer underwater swimming manipulator simulations"),
+    paths(
+        sims::create_sim,
+        sims::list_sims,
+        sims::get_sim,
+        sims::delete_sim,
+        sims::pause_sim,
+        sims::resume_sim,
+        sims::reset_sim,
+        sims::step_sim,
+        sims::set_rate,
+        sims::put_rate,
+        meta::healthz,
+        recordings::list_recordings,
+        recordings::get_recording,
+        recordings::start_recording,
+        recordings::stop_recording,
+        replays::create_replay,
+        replays::list_replays,
+        replays::get_replay,
+        replays::delete_replay
+    ),
+    components(schemas(
+        Problem,
+        sims::SimView,
+        sims::SimKeys,
+        sims::SimList,
+        sims::StepRequest,
+        sims::RateRequest,
+        recordings::RecordingView,
+        recordings::RecordingList,
+        recordings::RecordingStarted,
+        replays::ReplayRequest,
+        replays::ReplayView
+    ))
+)]
+#[derive(Debug)]
+pub struct ApiDoc;
+
+/// `/v1/openapi.json`.
+pub(super) async fn openapi(State(st): State<ApiState>) -> Json<serde_json::Value> {
+    Json(document(ApiDoc::openapi(), &st.registry.limits, st.api_token.is_some()))
+}
 
 /// Errors every operation of a kind can answer, besides those declared on its handler.
 fn common_errors(mutating: bool, has_body: bool, protected: bool) -> Vec<(&'static str, &'static str)> {
@@ -67,7 +118,7 @@ pub fn document(declared: utoipa::openapi::OpenApi, limits: &Limits, protected: 
     // The paper's first case as the example of a scenario.
     if let (Some(Value::Object(body)), Ok(example)) = (
         doc.pointer_mut("/paths/~1v1~1sims/post/requestBody/content/application~1json"),
-        serde_json::from_str::<Value>(include_str!("../../scenarios/paper-case-1.json")),
+        serde_json::from_str::<Value>(include_str!("../../../scenarios/paper-case-1.json")),
     ) {
         body.insert("example".into(), example);
     }
@@ -129,7 +180,7 @@ mod tests {
 
     fn doc(protected: bool) -> Value {
         let limits = Limits { max_links: 100, max_step_hz: 500, ..Limits::default() };
-        document(<crate::api::ApiDoc as utoipa::OpenApi>::openapi(), &limits, protected)
+        document(ApiDoc::openapi(), &limits, protected)
     }
 
     fn at<'a>(d: &'a Value, pointer: &str) -> &'a Value {

@@ -11,9 +11,10 @@ use std::time::Instant;
 use usm_proto::v1::{self, EventKind};
 use usm_proto::Message;
 
-use crate::hosted::{CommandKind, Hosted, Status};
-use crate::record::Topic;
-use crate::session_file::{RecordedSession, SessionFileError};
+use usm_proto::vocab::Topic;
+
+use super::reader::{RecordedSession, SessionFileError};
+use crate::hosting::{Hosted, Status};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ResimError {
@@ -143,7 +144,7 @@ pub fn resimulate(rec: &RecordedSession) -> Result<ResimReport, ResimError> {
     let mut seen_state = false;
     // Take steps until the simulation is at `target` (a fault stops it where it is).
     let advance = |h: &mut Hosted, target: u64, report: &mut ResimReport| {
-        while h.sim().state().step < target && h.status != Status::Faulted {
+        while h.sim().state().step < target && !matches!(h.status, Status::Faulted | Status::Finished) {
             h.step(now);
             report.steps += 1;
         }
@@ -174,12 +175,7 @@ pub fn resimulate(rec: &RecordedSession) -> Result<ResimReport, ResimError> {
                 report.states_compared += 1;
             }
             Topic::Effectors | Topic::Joints | Topic::Wrench | Topic::Actuation => {
-                let kind = match topic {
-                    Topic::Effectors => CommandKind::Effectors,
-                    Topic::Joints => CommandKind::Joints,
-                    Topic::Actuation => CommandKind::Actuation,
-                    _ => CommandKind::Wrench,
-                };
+                let Some(kind) = topic.command() else { continue };
                 advance(&mut h, step_of(m.log_time_ns), &mut report);
                 h.apply_recorded(kind, &m.data).map_err(|e| undecodable(index, &m.topic, &e))?;
                 report.commands_applied += 1;

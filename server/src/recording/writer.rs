@@ -55,69 +55,7 @@ pub const FLUSH_INTERVAL: Duration = Duration::from_millis(250);
 /// Uncompressed chunk size at which a chunk is closed early.
 const CHUNK_BYTES: u64 = 1 << 20;
 
-/// The recorded channels that mirror Zenoh keys.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Topic {
-    State,
-    Effectors,
-    Joints,
-    Wrench,
-    Actuation,
-    Events,
-}
-
-impl Topic {
-    pub const ALL: [Topic; 6] =
-        [Topic::State, Topic::Effectors, Topic::Joints, Topic::Wrench, Topic::Actuation, Topic::Events];
-
-    /// The protobuf message type of the channel.
-    pub fn schema(self) -> &'static str {
-        match self {
-            Self::State => "usm.v1.State",
-            Self::Effectors => "usm.v1.EffectorCommand",
-            Self::Joints => "usm.v1.JointCommand",
-            Self::Wrench => "usm.v1.WrenchCommand",
-            Self::Actuation => "usm.v1.ActuationCommand",
-            Self::Events => "usm.v1.Event",
-        }
-    }
-
-    /// The key suffix after `usm/v1/sims/{id}/`.
-    pub fn suffix(self) -> &'static str {
-        match self {
-            Self::State => "state",
-            Self::Effectors => "cmd/effectors",
-            Self::Joints => "cmd/joints",
-            Self::Wrench => "cmd/wrench",
-            Self::Actuation => "cmd/actuation",
-            Self::Events => "events",
-        }
-    }
-
-    pub fn key(self, sim_id: &str) -> String {
-        format!("{}/{}", keys::sim_root(sim_id), self.suffix())
-    }
-
-    pub fn from_suffix(s: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|t| t.suffix() == s)
-    }
-
-    fn index(self) -> usize {
-        match self {
-            Self::State => 0,
-            Self::Effectors => 1,
-            Self::Joints => 2,
-            Self::Wrench => 3,
-            Self::Actuation => 4,
-            Self::Events => 5,
-        }
-    }
-}
-
-/// Topic of the Foxglove scene channel (relative to the simulation's key root).
-pub const SCENE_SUFFIX: &str = "foxglove/scene";
-/// Topic of the Foxglove transforms channel.
-pub const TF_SUFFIX: &str = "foxglove/tf";
+pub use usm_proto::vocab::{Topic, SCENE_SUFFIX, TF_SUFFIX};
 
 #[derive(Debug, thiserror::Error)]
 pub enum RecordError {
@@ -138,18 +76,7 @@ pub struct SessionInfo {
     pub step_hz: u32,
 }
 
-/// Simulation time of a step in nanoseconds (exact for integer step rates).
-pub fn log_time_ns(step: u64, step_hz: u32) -> u64 {
-    let ns = u128::from(step) * 1_000_000_000 / u128::from(step_hz.max(1));
-    u64::try_from(ns).unwrap_or(u64::MAX)
-}
-
-pub fn wall_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
-        .unwrap_or(0)
-}
+pub use crate::hosting::clock::{log_time_ns, wall_ns};
 
 /// `YYYYmmddTHHMMSSZ` for a Unix time in seconds (UTC), for file names.
 pub fn utc_stamp(unix_s: u64) -> String {
@@ -603,7 +530,7 @@ impl Recorder {
         self.shared.stop.store(true, std::sync::atomic::Ordering::Release);
         self.shared.ring();
         if let Some(t) = self.thread.lock().take() {
-            crate::scheduler::join_until(t, Instant::now() + timeout, "the recorder (finishing its files)");
+            crate::threads::join_until(t, Instant::now() + timeout, "the recorder (finishing its files)");
         }
     }
 }
@@ -707,15 +634,32 @@ impl Recording {
     }
 }
 
-/// Why [`Recording::close`] returned without a finished file.
-#[derive(Debug, thiserror::Error)]
-pub enum CloseError {
-    /// Not finished within the wait: the recorder finishes it after the messages queued
-    /// before the close.
-    #[error("{0}: still being written (the recorder finishes it after the messages queued before the stop)")]
-    Pending(String),
-    #[error("{0}")]
-    Failed(String),
+pub use crate::hosting::CloseError;
+
+impl crate::hosting::RecordSink for Recording {
+    fn name(&self) -> String {
+        Recording::name(self)
+    }
+
+    fn record(&mut self, topic: Topic, log_time_ns: u64, wall_ns: u64, data: Vec<u8>) {
+        Recording::record(self, topic, log_time_ns, wall_ns, data);
+    }
+
+    fn lost(&self) -> u64 {
+        self.lost
+    }
+
+    fn ended(&self) -> Option<String> {
+        Recording::ended(self)
+    }
+
+    fn close(self: Box<Self>, timeout: Duration) -> Result<(), CloseError> {
+        Recording::close(*self, timeout)
+    }
+
+    fn discard(self: Box<Self>) {
+        Recording::discard(*self);
+    }
 }
 
 impl Drop for Recording {
@@ -935,7 +879,7 @@ mod tests {
     }
 
     fn session(dir: &Path, name: &str) -> (PathBuf, SessionFile) {
-        let scenario = usm_core::Scenario::from_json(include_str!("../../scenarios/paper-case-1.json")).unwrap();
+        let scenario = usm_core::Scenario::from_json(include_str!("../../../scenarios/paper-case-1.json")).unwrap();
         let model = Arc::new(Model::from_scenario(&scenario));
         std::fs::create_dir_all(dir).unwrap();
         let path = dir.join(name);
@@ -974,7 +918,7 @@ mod tests {
         shared.stop.store(true, std::sync::atomic::Ordering::Release);
         shared.ring();
         thread.join().unwrap();
-        let rec = crate::session_file::RecordedSession::read(&path).unwrap();
+        let rec = crate::recording::reader::RecordedSession::read(&path).unwrap();
         let texts: Vec<String> = rec
             .messages
             .iter()

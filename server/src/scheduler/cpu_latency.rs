@@ -4,11 +4,11 @@
 //! tools make for their run (rt-tests' `cyclictest` writes 0 by default; tuned's
 //! `latency-performance` profile holds it too), at the price of idle power.
 //!
-//! Why usmd offers it, measured on the 2-core VM of docs/performance-notes.md (its kernel halts an idle
-//! vCPU at once, `haltpoll.guest_halt_poll_ns=0`): Zenoh's own publication-to-subscriber
-//! latency drops from a p50 of 214 us to 63 us at 500 messages/s, and at 500 simulations a
-//! step finds warm caches again (the server's CPU drops from 1.15 to 0.86 cores for the
-//! same work). The request is system-wide, so it also serves subscribers on the same host,
+//! Why usmd offers it: on a machine whose kernel halts an idle vCPU at once, every wake-up
+//! pays the exit from the idle state and finds cold caches, both in Zenoh's delivery and in
+//! the next step; with the request held, the latency and the CPU for the same work fall
+//! (docs/performance-notes.md, "With `--cpu-latency-us 0` and fine pacing", has the
+//! figures). The request is system-wide, so it also serves subscribers on the same host,
 //! and it ends when the file is closed (when usmd exits, however it exits).
 
 use std::fs::File;

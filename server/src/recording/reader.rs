@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use crate::record::{FORMAT, SCENARIO_METADATA, SESSION_METADATA};
+use super::writer::{FORMAT, SCENARIO_METADATA, SESSION_METADATA};
 
 /// The first bytes of every MCAP file.
 const MAGIC: &[u8] = b"\x89MCAP0\r\n";

@@ -1,19 +1,29 @@
 //! One hosted simulation: the core `Simulation` plus what hosting adds (run mode, clock,
-//! held client commands, watchdog, status, counters). No I/O here: the scheduler and the
-//! bus call in, and get back the messages to publish.
+//! held client commands, watchdog, status, counters, what to record).
+//!
+//! Owns the hosting state machine and nothing else: no Zenoh, HTTP, MCAP, threads or
+//! sleeps. Its clocks are injected ([`clock::Clock`]), its recording is a
+//! [`sink::RecordSink`]; the scheduler and the bus call in, and get back the messages to
+//! publish.
 
 use std::time::{Duration, Instant};
 
-use usm_core::allocation::{allocate, allocation_matrix};
-use usm_core::control::{joint_heading, Actuation, JointDrive, ServoGains};
-use usm_core::kinematics::LinkFrames;
-use usm_core::scenario::{ClockMode, RunMode};
+use usm_core::control::{Actuation, Controller, EffectorSource, JointSource, Source};
+use usm_core::scenario::{AtDuration, ClockMode, RunMode};
 use usm_core::{Scenario, Simulation, State};
 use usm_proto::v1::{self, EventKind, SimStatus};
 use usm_proto::{check_values, decode, CommandError, Message};
 
-use crate::record::{log_time_ns, wall_ns, Recording, Topic};
-use crate::rtf::RtfMeter;
+use usm_proto::vocab::Topic;
+pub use usm_proto::vocab::{status_name, CommandKind};
+
+use self::clock::{log_time_ns, Clock, SystemClock};
+use self::rtf::RtfMeter;
+pub use self::sink::{CloseError, RecordSink};
+
+pub mod clock;
+pub mod rtf;
+pub mod sink;
 
 /// Steps per measurement window of a simulation's step cost.
 pub const COST_WINDOW: usize = 32;
@@ -23,36 +33,6 @@ pub const MAX_COMMAND_BYTES: usize = 1 << 20;
 
 /// Default watchdog timeout of `wrench` and `direct` simulations [s].
 pub const DEFAULT_WATCHDOG_S: f64 = 0.5;
-
-/// Which command key a payload came on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum CommandKind {
-    Effectors,
-    Joints,
-    Wrench,
-    /// Effectors and joints at once.
-    Actuation,
-}
-
-impl CommandKind {
-    pub fn from_suffix(s: &str) -> Option<Self> {
-        match s {
-            "effectors" => Some(Self::Effectors),
-            "joints" => Some(Self::Joints),
-            "wrench" => Some(Self::Wrench),
-            "actuation" => Some(Self::Actuation),
-            _ => None,
-        }
-    }
-    pub fn suffix(self) -> &'static str {
-        match self {
-            Self::Effectors => "effectors",
-            Self::Joints => "joints",
-            Self::Wrench => "wrench",
-            Self::Actuation => "actuation",
-        }
-    }
-}
 
 /// A client's joint command.
 #[derive(Debug, Clone, PartialEq)]
@@ -107,6 +87,8 @@ pub enum Status {
     Running,
     Paused,
     Faulted,
+    /// Reached its scenario's `duration` (`at_duration: finish`); a reset runs it again.
+    Finished,
 }
 
 /// The hosted simulation. Lives behind a mutex in the registry.
@@ -119,13 +101,14 @@ pub struct Hosted {
     pub real_time_factor: f64,
     pub status: Status,
     pub fault: Option<String>,
+    /// What happens at the scenario's duration, and the step that ends it.
+    at_duration: AtDuration,
+    end_step: u64,
     sim: Simulation,
     initial: State,
-    frames: LinkFrames,
-    t_matrix: Vec<f64>,
-    /// The allocation weights of `wrench` mode: the scenario's, else 1 for every effector
-    /// (the default of the server-side stack, `usm_core::control`).
-    allocation_weights: Vec<f64>,
+    /// The core's stack for this mode before any command ([`Controller::for_source`]): what
+    /// the client's commands are put into ([`Hosted::sync_controller`]).
+    baseline: Controller,
     /// Client commands, held until replaced.
     effectors: Option<Vec<f64>>,
     joints: Option<JointHold>,
@@ -155,10 +138,13 @@ pub struct Hosted {
     /// Test failpoint (`USMD_FAILPOINTS`): the step from this step number on panics, as a bug
     /// in the step would, so that the tests can show that a panic faults only its simulation.
     pub panic_at_step: Option<u64>,
-    /// Test failpoint: this step takes [`crate::config::HANG`] (once).
+    /// Test failpoint: the step from this step number does not return for a while (once;
+    /// the scheduler makes it wait, see [`Hosted::take_hang`]).
     pub hang_at_step: Option<u64>,
     /// The open recording, if any.
-    recording: Option<Recording>,
+    recording: Option<Box<dyn RecordSink>>,
+    /// The clocks this simulation reads.
+    clock_source: std::sync::Arc<dyn Clock>,
     /// Messages lost by this simulation's earlier recordings.
     recording_lost_before: u64,
     /// Why the last recording ended on the recorder's side (write error, limit).
@@ -181,40 +167,38 @@ pub fn seconds(s: f64) -> Duration {
     }
 }
 
-fn now_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
-        .unwrap_or(0)
-}
-
 impl Hosted {
-    /// Host a validated scenario.
+    /// Host a validated scenario on the process's clocks.
     pub fn new(id: String, scenario: Scenario) -> Result<Self, usm_core::ScenarioError> {
-        let sim = Simulation::new(&scenario)?;
+        Self::with_clock(id, scenario, std::sync::Arc::new(SystemClock))
+    }
+
+    /// Host a validated scenario on the given clocks.
+    pub fn with_clock(
+        id: String,
+        scenario: Scenario,
+        clock_source: std::sync::Arc<dyn Clock>,
+    ) -> Result<Self, usm_core::ScenarioError> {
+        let mode = scenario.mode.unwrap_or_default();
+        let sim = Simulation::with_source(&scenario, Source::from(mode))?;
         let n = sim.model().link_count();
         let initial = sim.state().clone();
         let applied = sim.control().actuation.clone();
-        let allocation_weights = scenario
-            .control
-            .allocation
-            .as_ref()
-            .and_then(|a| a.weights.clone())
-            .unwrap_or_else(|| vec![1.0; sim.model().effector_count()]);
+        let baseline = sim.controller().clone();
         Ok(Self {
             id,
-            mode: scenario.mode.unwrap_or_default(),
+            mode,
             clock: scenario.clock.unwrap_or_default(),
             real_time_factor: scenario.real_time_factor.unwrap_or(1.0),
             watchdog: seconds(scenario.watchdog_timeout.unwrap_or(DEFAULT_WATCHDOG_S)),
-            scenario,
             status: Status::Running,
             fault: None,
+            at_duration: scenario.at_duration.unwrap_or_default(),
+            end_step: scenario.duration_steps(),
+            scenario,
             sim,
             initial,
-            frames: LinkFrames::with_links(n),
-            t_matrix: Vec::new(),
-            allocation_weights,
+            baseline,
             effectors: None,
             joints: None,
             wrench: None,
@@ -236,7 +220,8 @@ impl Hosted {
             recording_lost_before: 0,
             recording_error: None,
             driven: false,
-            rtf: RtfMeter::new(Instant::now()),
+            rtf: RtfMeter::new(clock_source.now()),
+            clock_source,
         })
     }
 
@@ -248,8 +233,23 @@ impl Hosted {
         Ok(h)
     }
 
+    /// The wall clock as the wire's signed nanoseconds.
+    fn wall_ns_i64(&self) -> i64 {
+        i64::try_from(self.clock_source.wall_ns()).unwrap_or(i64::MAX)
+    }
+
+    /// The hang failpoint is due at this step (and is cleared): the caller makes the step
+    /// wait, with its lock held, as a step that does not return would.
+    pub fn take_hang(&mut self) -> bool {
+        if self.hang_at_step == Some(self.sim.state().step) {
+            self.hang_at_step = None;
+            return true;
+        }
+        false
+    }
+
     /// Start recording into `rec`: the current state is its first message.
-    pub fn start_recording(&mut self, rec: Recording) {
+    pub fn start_recording(&mut self, rec: Box<dyn RecordSink>) {
         self.recording = Some(rec);
         self.recording_error = None;
         let state = self.state_message();
@@ -257,22 +257,22 @@ impl Hosted {
     }
 
     /// Stop recording; the caller closes the file.
-    pub fn take_recording(&mut self) -> Option<Recording> {
+    pub fn take_recording(&mut self) -> Option<Box<dyn RecordSink>> {
         let rec = self.recording.take();
         if let Some(r) = &rec {
-            self.recording_lost_before += r.lost;
+            self.recording_lost_before += r.lost();
         }
         rec
     }
 
-    pub fn recording(&self) -> Option<&Recording> {
-        self.recording.as_ref().filter(|r| r.ended().is_none())
+    pub fn recording(&self) -> Option<&dyn RecordSink> {
+        self.recording.as_deref().filter(|r| r.ended().is_none())
     }
 
     /// A recording the recorder ended (a write error, a full disk, its size or duration
     /// limit) stops here: the status says why and an event is published.
     fn check_recording(&mut self, out: &mut StepOutput) {
-        let Some(why) = self.recording.as_ref().and_then(Recording::ended) else { return };
+        let Some(why) = self.recording.as_ref().and_then(|r| r.ended()) else { return };
         drop(self.take_recording());
         self.recording_error = Some(why.clone());
         out.events.push(self.event(EventKind::Recording, why, "failed"));
@@ -281,7 +281,7 @@ impl Hosted {
     fn record(&mut self, topic: Topic, data: Vec<u8>) {
         let log_ns = log_time_ns(self.sim.state().step, self.sim.step_hz());
         if let Some(r) = &mut self.recording {
-            r.record(topic, log_ns, wall_ns(), data);
+            r.record(topic, log_ns, self.clock_source.wall_ns(), data);
         }
     }
 
@@ -301,7 +301,7 @@ impl Hosted {
     pub fn record_event(&mut self, ev: &v1::Event) {
         if let Some(r) = &mut self.recording {
             let log_ns = log_time_ns(ev.step, self.sim.step_hz());
-            r.record(Topic::Events, log_ns, wall_ns(), ev.encode_to_vec());
+            r.record(Topic::Events, log_ns, self.clock_source.wall_ns(), ev.encode_to_vec());
         }
     }
 
@@ -309,12 +309,14 @@ impl Hosted {
     pub fn trip_watchdog(&mut self) {
         self.watchdog_tripped = true;
         self.safe_setpoints = self.sim.state().joint_angles().collect();
+        self.sync_controller();
     }
 
     /// Re-simulation: apply a recorded command (it was valid when recorded).
     pub fn apply_recorded(&mut self, kind: CommandKind, payload: &[u8]) -> Result<(), CommandError> {
         self.apply_command(kind, payload)?;
         self.watchdog_tripped = false;
+        self.sync_controller();
         Ok(())
     }
 
@@ -392,6 +394,9 @@ impl Hosted {
         if self.status == Status::Faulted {
             return Err(format!("simulation {id} is faulted; reset it first"));
         }
+        if self.status == Status::Finished {
+            return Err(format!("simulation {id} has finished (its scenario's duration); reset it to run again"));
+        }
         if self.steps_pending > 0 {
             return Err(format!(
                 "simulation {id} is still taking a step request ({} steps left); wait for it, or pause to cancel it",
@@ -451,7 +456,20 @@ impl Hosted {
             Status::Running => SimStatus::Running,
             Status::Paused => SimStatus::Paused,
             Status::Faulted => SimStatus::Faulted,
+            Status::Finished => SimStatus::Finished,
         }
+    }
+
+    /// A command this simulation will not take (a key it has no command for): counted, and
+    /// the event that says why returned for publication.
+    pub fn reject_command(&mut self, why: String, key: &str) -> v1::Event {
+        self.commands_rejected += 1;
+        self.event(EventKind::CommandRejected, why, key)
+    }
+
+    /// One of its steps ended after its next deadline (the scheduler's measure).
+    pub fn note_late_step(&mut self) {
+        self.late_steps += 1;
     }
 
     pub fn event(&self, kind: EventKind, message: impl Into<String>, key: &str) -> v1::Event {
@@ -462,7 +480,7 @@ impl Hosted {
             kind: kind as i32,
             message: message.into(),
             key: key.to_owned(),
-            wall_time_ns: now_ns(),
+            wall_time_ns: self.wall_ns_i64(),
         }
     }
 
@@ -476,7 +494,7 @@ impl Hosted {
         } else {
             (&self.applied, self.sim.achieved_wrench(&self.applied.effector_forces_n))
         };
-        usm_proto::state_message(&self.id, &self.sim, actuation, achieved, self.wire_status(), now_ns())
+        usm_proto::state_message(&self.id, &self.sim, actuation, achieved, self.wire_status(), self.wall_ns_i64())
     }
 
     /// Decode, check and hold a client command. In lockstep, the command also takes a step.
@@ -484,22 +502,17 @@ impl Hosted {
         if payload.len() > MAX_COMMAND_BYTES {
             self.commands_rejected += 1;
             let why = format!("{} bytes exceed the limit of {MAX_COMMAND_BYTES} bytes for a command", payload.len());
-            let ev = self.event(EventKind::CommandRejected, format!("rejected {}: {why}", kind.suffix()), key);
+            let ev = self.event(EventKind::CommandRejected, format!("rejected {}: {why}", kind.name()), key);
             self.record_event(&ev);
             return Err(ev);
         }
         match self.apply_command(kind, payload) {
             Ok(canonical) => {
                 // Recorded as applied: at the state the next step starts from.
-                let topic = match kind {
-                    CommandKind::Effectors => Topic::Effectors,
-                    CommandKind::Joints => Topic::Joints,
-                    CommandKind::Wrench => Topic::Wrench,
-                    CommandKind::Actuation => Topic::Actuation,
-                };
+                let topic = kind.topic();
                 // The command as understood (re-encoded: unknown fields are not recorded).
                 self.record(topic, canonical);
-                self.last_command = Some(Instant::now());
+                self.last_command = Some(self.clock_source.now());
                 let mut out = StepOutput::default();
                 if self.watchdog_tripped {
                     self.watchdog_tripped = false;
@@ -507,10 +520,11 @@ impl Hosted {
                         out.events.push(self.event(EventKind::Watchdog, "client commands resumed", key));
                     }
                 }
+                self.sync_controller();
                 self.record_out(&out);
                 if self.clock == ClockMode::Lockstep && self.status == Status::Running {
                     // step() records its own output.
-                    let step = self.step(Instant::now());
+                    let step = self.step(self.clock_source.now());
                     out.state = step.state;
                     out.events.extend(step.events);
                 }
@@ -518,7 +532,7 @@ impl Hosted {
             }
             Err(e) => {
                 self.commands_rejected += 1;
-                let ev = self.event(EventKind::CommandRejected, format!("rejected {}: {e}", kind.suffix()), key);
+                let ev = self.event(EventKind::CommandRejected, format!("rejected {}: {e}", kind.name()), key);
                 self.record_event(&ev);
                 Err(ev)
             }
@@ -595,102 +609,85 @@ impl Hosted {
         }
     }
 
-    /// The actuation of the next step in `wrench` and `direct` modes.
-    fn client_actuation(&mut self, now: Instant) -> (Actuation, Option<v1::Event>) {
-        let (r, nj) = (self.sim.model().effector_count(), self.sim.model().joint_count());
+    /// The watchdog of `wrench` and `direct` modes, at the start of a step at `now`: a
+    /// client silent for longer than the timeout gets zero forces and its joints held where
+    /// they are, until its next command. Returns the event of a trip to announce.
+    fn check_watchdog(&mut self, now: Instant) -> Option<v1::Event> {
         let silent = !self.driven && self.last_command.is_none_or(|t| now.duration_since(t) > self.watchdog);
         // Lockstep runs on commands: a quiet client is not a fault there.
-        let watchdog_applies = self.clock != ClockMode::Lockstep;
-        let mut event = None;
-        if watchdog_applies && silent && !self.watchdog_tripped {
-            self.watchdog_tripped = true;
-            self.safe_setpoints = self.sim.state().joint_angles().collect();
-            // Key "trip": re-simulation replays the trip at this step (announced or not).
-            let trip = self.event(
-                EventKind::Watchdog,
-                format!(
-                    "no client command for {:.3} s: holding zero forces and the current joint angles",
-                    self.watchdog.as_secs_f64()
-                ),
-                "trip",
-            );
-            if self.last_command.is_some() {
-                self.watchdog_announced = true;
-                event = Some(trip);
-            } else {
-                self.record_event(&trip);
-            }
+        if self.clock == ClockMode::Lockstep || !silent || self.watchdog_tripped {
+            return None;
         }
-        let servo = self.sim.controller().servo;
-        let hold_joints = |q: Vec<f64>, servo: Option<ServoGains>| match servo {
-            Some(g) => JointDrive::Servo { q_ref: q, kp: g.kp, kd: g.kd },
-            None => JointDrive::Torque(vec![0.0; nj]),
-        };
-        if watchdog_applies && self.watchdog_tripped {
-            return (
-                Actuation { effector_forces_n: vec![0.0; r], joints: hold_joints(self.safe_setpoints.clone(), servo) },
-                event,
-            );
+        self.watchdog_tripped = true;
+        self.safe_setpoints = self.sim.state().joint_angles().collect();
+        self.sync_controller();
+        // Key "trip": re-simulation replays the trip at this step (announced or not).
+        let trip = self.event(
+            EventKind::Watchdog,
+            format!(
+                "no client command for {:.3} s: holding zero forces and the current joint angles",
+                self.watchdog.as_secs_f64()
+            ),
+            "trip",
+        );
+        if self.last_command.is_some() {
+            self.watchdog_announced = true;
+            Some(trip)
+        } else {
+            self.record_event(&trip);
+            None
         }
-        // Borrowed only from here on: the watchdog above needs `&mut self`.
-        let model = self.sim.model();
-        let actuation = match self.mode {
-            RunMode::Direct => Actuation {
-                effector_forces_n: {
-                    let mut f = self.effectors.clone().unwrap_or_else(|| vec![0.0; r]);
-                    usm_core::control::saturate(model, &mut f);
-                    f
-                },
-                joints: match &self.joints {
-                    Some(JointHold::Torques(u)) => JointDrive::Torque(u.clone()),
-                    Some(JointHold::Setpoints(q)) => hold_joints(q.clone(), servo),
-                    None => hold_joints(vec![0.0; nj], servo),
-                },
-            },
-            RunMode::Wrench | RunMode::Server => {
-                // Allocation (27), (32) of the client's wrench; joint law (33) from the
-                // scenario's guidance, as the server-side stack would run it.
-                let s = self.sim.state();
-                self.frames.update(model, &s.psi, s.p_cm, &s.psi_dot, s.p_cm_dot);
-                self.t_matrix.resize(3 * r, 0.0);
-                allocation_matrix(model, &s.psi, &self.frames, s.p_cm, &mut self.t_matrix);
-                let tau = self.wrench.unwrap_or([0.0; 3]);
-                let a = allocate(model, &self.t_matrix, &self.allocation_weights, tau);
-                let c = self.sim.control();
-                let gain = self.scenario.control.joint_heading_gain.unwrap_or(0.0);
-                let q = if gain != 0.0 {
-                    joint_heading(gain, c.guidance.heading_ref_rad, s.psi[model.link_count() - 1])
-                } else {
-                    0.0
+    }
+
+    /// Put what the client holds (or, after a watchdog trip, the safe hold) into the core's
+    /// stack, so that the next step applies it: one control path for every mode, one
+    /// allocation per evaluation.
+    fn sync_controller(&mut self) {
+        let nj = self.sim.model().joint_count();
+        let r = self.sim.model().effector_count();
+        let tripped = self.watchdog_tripped && self.clock != ClockMode::Lockstep;
+        let (effectors, joints) = match self.mode {
+            RunMode::Server => return,
+            _ if tripped => (EffectorSource::Zero, JointSource::Setpoints(self.safe_setpoints.clone())),
+            RunMode::Wrench => {
+                let effectors = match &self.baseline.effectors {
+                    EffectorSource::Wrench { weights, .. } => {
+                        EffectorSource::Wrench { wrench: self.wrench.unwrap_or([0.0; 3]), weights: weights.clone() }
+                    }
+                    other => other.clone(),
                 };
-                Actuation { effector_forces_n: a.forces_n, joints: hold_joints(vec![q; nj], servo) }
+                (effectors, self.baseline.joints.clone())
             }
+            RunMode::Direct => (
+                EffectorSource::Constant(self.effectors.clone().unwrap_or_else(|| vec![0.0; r])),
+                match &self.joints {
+                    Some(JointHold::Torques(u)) => JointSource::Torques(u.clone()),
+                    Some(JointHold::Setpoints(q)) => JointSource::Setpoints(q.clone()),
+                    None => JointSource::Setpoints(vec![0.0; nj]),
+                },
+            ),
         };
-        (actuation, event)
+        self.sim.update_controller(|c| {
+            c.effectors = effectors;
+            c.joints = joints;
+        });
     }
 
     /// Take one step with the mode's commands. Publishes (returns) the new state when due.
     pub fn step(&mut self, now: Instant) -> StepOutput {
         let mut out = StepOutput::default();
-        if self.status == Status::Faulted {
+        if matches!(self.status, Status::Faulted | Status::Finished) {
             return out;
         }
         if self.panic_at_step.is_some_and(|k| self.sim.state().step >= k) {
             panic!("failpoint step-panic at step {}", self.sim.state().step);
         }
-        if self.hang_at_step == Some(self.sim.state().step) {
-            self.hang_at_step = None;
-            std::thread::sleep(crate::config::HANG);
+        if self.mode != RunMode::Server {
+            out.events.extend(self.check_watchdog(now));
+            // The state shows what this step applies (a client's command over the step).
+            self.applied.clone_from(&self.sim.control().actuation);
         }
-        let result = if self.mode == RunMode::Server {
-            self.sim.step()
-        } else {
-            let (actuation, event) = self.client_actuation(now);
-            out.events.extend(event);
-            let r = self.sim.step_with(&actuation);
-            self.applied = actuation;
-            r
-        };
+        let result = self.sim.step();
         if let Err(e) = result {
             self.status = Status::Faulted;
             let msg = format!("simulation faulted: {e}");
@@ -710,9 +707,40 @@ impl Hosted {
             self.publish_phase = (self.publish_phase - 1.0).max(0.0);
             out.state = Some(self.state_message().into());
         }
+        let ends = self.at_duration != AtDuration::Continue && self.sim.state().step == self.end_step;
+        if ends {
+            self.end_of_duration(&mut out);
+        }
         self.record_out(&out);
         self.check_recording(&mut out);
+        if ends && self.status == Status::Finished {
+            // Its last message is in the recording: dropping the handle finishes the file
+            // (the recorder does it after what was queued; nothing waits here).
+            drop(self.take_recording());
+        }
         out
+    }
+
+    /// The scenario's duration is reached: finish (or pause) here, as `usmd run` ends there.
+    fn end_of_duration(&mut self, out: &mut StepOutput) {
+        self.steps_pending = 0;
+        let at = format!("its duration of {} s (step {})", self.scenario.duration, self.end_step);
+        match self.at_duration {
+            AtDuration::Continue => return,
+            AtDuration::Pause => {
+                self.status = Status::Paused;
+                out.events.push(self.event(EventKind::Paused, format!("paused at {at}"), "duration"));
+            }
+            AtDuration::Finish => {
+                self.status = Status::Finished;
+                out.events.push(self.event(EventKind::Finished, format!("finished at {at}"), "duration"));
+                if let Some(name) = self.recording().map(|r| r.name()) {
+                    out.events.push(self.event(EventKind::Recording, format!("recording to {name} closed"), "stop"));
+                }
+            }
+        }
+        // Subscribers see the last state, whatever the publication rate.
+        out.state = Some(self.state_message().into());
     }
 
     /// Start the measurement window at `start` (see [`RtfMeter::start_at`]).
@@ -747,14 +775,15 @@ impl Hosted {
     /// Back to the initial state; commands cleared; a faulted simulation runs again.
     pub fn reset(&mut self) -> v1::Event {
         self.sim.set_state(self.initial.clone());
-        self.applied = self.sim.control().actuation.clone();
         self.effectors = None;
         self.joints = None;
         self.wrench = None;
         self.last_command = None;
         self.watchdog_tripped = false;
         self.watchdog_announced = false;
-        if self.status == Status::Faulted {
+        self.sync_controller();
+        self.applied = self.sim.control().actuation.clone();
+        if matches!(self.status, Status::Faulted | Status::Finished) {
             self.status = Status::Running;
             self.fault = None;
         }
@@ -803,8 +832,8 @@ impl Hosted {
             publish_hz: self.scenario.rates.publish_hz,
             scenario_json: String::new(),
             fault: self.fault.clone().unwrap_or_default(),
-            recording: self.recording().map(Recording::name).unwrap_or_default(),
-            recording_lost: self.recording_lost_before + self.recording.as_ref().map_or(0, |r| r.lost),
+            recording: self.recording().map(|r| r.name()).unwrap_or_default(),
+            recording_lost: self.recording_lost_before + self.recording.as_ref().map_or(0, |r| r.lost()),
             replay_id: String::new(),
             replay_of: String::new(),
             state: None,
@@ -812,7 +841,7 @@ impl Hosted {
             recording_error: self
                 .recording
                 .as_ref()
-                .and_then(Recording::ended)
+                .and_then(|r| r.ended())
                 .or_else(|| self.recording_error.clone())
                 .unwrap_or_default(),
         }
@@ -835,26 +864,18 @@ pub fn clock_name(c: ClockMode) -> &'static str {
     }
 }
 
-pub fn status_name(s: SimStatus) -> &'static str {
-    match s {
-        SimStatus::Running => "running",
-        SimStatus::Paused => "paused",
-        SimStatus::Faulted => "faulted",
-        SimStatus::Waiting => "waiting",
-        SimStatus::Replay => "replay",
-        SimStatus::Finished => "finished",
-        SimStatus::Unspecified => "unspecified",
-    }
-}
-
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
-    use super::*;
+    use std::sync::Arc;
+
     use rand::{Rng, SeedableRng};
+    use usm_core::control::JointDrive;
+
+    use super::*;
 
     fn hosted(mode: &str, clock: &str) -> Hosted {
-        let text = include_str!("../../scenarios/paper-case-1.json");
+        let text = include_str!("../../../scenarios/paper-case-1.json");
         let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
         v["mode"] = serde_json::json!(mode);
         v["clock"] = serde_json::json!(clock);
@@ -940,6 +961,113 @@ mod tests {
         h.pause();
         assert_eq!(h.load_cores(), 0.0);
         h.note_step_cost(f64::NAN);
+    }
+
+    fn hosted_on(mode: &str, clock: &str, extra: serde_json::Value) -> (Hosted, clock::ManualClock) {
+        let text = include_str!("../../../scenarios/paper-case-1.json");
+        let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+        v["mode"] = serde_json::json!(mode);
+        v["clock"] = serde_json::json!(clock);
+        for (k, x) in extra.as_object().unwrap() {
+            v[k] = x.clone();
+        }
+        let c = clock::ManualClock::new();
+        let h = Hosted::with_clock("t-1".into(), Scenario::from_json(&v.to_string()).unwrap(), Arc::new(c.clone()))
+            .unwrap();
+        (h, c)
+    }
+
+    fn kinds(out: &StepOutput) -> Vec<(EventKind, String)> {
+        out.events.iter().map(|e| (EventKind::try_from(e.kind).unwrap(), e.key.clone())).collect()
+    }
+
+    /// The watchdog on the injected clock: quiet before the first command (recorded, not
+    /// announced), a trip after the timeout of silence that holds zero forces, and commands
+    /// that end it.
+    #[test]
+    fn the_watchdog_trips_on_silence_and_commands_end_it() {
+        let (mut h, c) = hosted_on("direct", "realtime", serde_json::json!({"watchdog_timeout": 0.2}));
+        let forces = v1::EffectorCommand { forces: vec![2.0, 0.0, 0.0] }.encode_to_vec();
+        // Before any command: a silent trip, nothing announced.
+        c.advance(Duration::from_millis(300));
+        assert!(kinds(&h.step(c.now())).is_empty());
+        h.command(CommandKind::Effectors, &forces, "k").unwrap();
+        let out = h.command(CommandKind::Effectors, &forces, "k").unwrap();
+        assert!(kinds(&out).is_empty(), "a second command ends nothing");
+        for _ in 0..10 {
+            c.advance(Duration::from_millis(10));
+            h.step(c.now());
+        }
+        assert_eq!(h.applied.effector_forces_n, vec![2.0, 0.0, 0.0], "the held command is applied");
+        // 0.2 s of silence: the trip, announced, and zero forces from that step on.
+        c.advance(Duration::from_millis(200));
+        let out = h.step(c.now());
+        assert_eq!(kinds(&out), vec![(EventKind::Watchdog, "trip".to_owned())]);
+        assert_eq!(h.applied.effector_forces_n, vec![0.0; 3]);
+        let held: Vec<f64> = h.sim().state().joint_angles().collect();
+        assert!(matches!(&h.sim().control().actuation.joints, JointDrive::Servo { q_ref, .. } if *q_ref == held));
+        assert!(kinds(&h.step(c.now())).is_empty(), "announced once");
+        // A command ends it.
+        let out = h.command(CommandKind::Effectors, &forces, "k").unwrap();
+        assert_eq!(kinds(&out), vec![(EventKind::Watchdog, "k".to_owned())]);
+        h.step(c.now());
+        assert_eq!(h.applied.effector_forces_n, vec![2.0, 0.0, 0.0]);
+    }
+
+    /// Lockstep runs on commands: silence is never a fault there.
+    #[test]
+    fn a_lockstep_client_may_be_silent() {
+        let (mut h, c) = hosted_on("direct", "lockstep", serde_json::json!({"watchdog_timeout": 0.01}));
+        let forces = v1::EffectorCommand { forces: vec![1.0, 0.0, 0.0] }.encode_to_vec();
+        let out = h.command(CommandKind::Effectors, &forces, "k").unwrap();
+        assert!(out.state.is_some(), "a lockstep command takes a step");
+        c.advance(Duration::from_secs(100));
+        let out = h.command(CommandKind::Effectors, &forces, "k").unwrap();
+        assert!(kinds(&out).is_empty());
+        assert_eq!(h.applied.effector_forces_n, vec![1.0, 0.0, 0.0]);
+        assert_eq!(h.sim().state().step, 2);
+    }
+
+    /// Wrench mode's one control path against the core's allocation called by hand: the
+    /// forces a step applies are (32) of the client's wrench with the scenario's weights at
+    /// the state the step starts from.
+    #[test]
+    fn a_client_wrench_is_allocated_once_by_the_cores_stack() {
+        let (mut h, c) = hosted_on("wrench", "lockstep", serde_json::json!({}));
+        let tau = [3.0, -1.0, 0.5];
+        let before = h.sim().state().clone();
+        let cmd = v1::WrenchCommand { wrench: Some(tau.into()) }.encode_to_vec();
+        c.advance(Duration::from_millis(10));
+        h.command(CommandKind::Wrench, &cmd, "k").unwrap();
+        let model = h.sim().model().clone();
+        let mut frames = usm_core::kinematics::LinkFrames::with_links(model.link_count());
+        frames.update(&model, &before.psi, before.p_cm, &before.psi_dot, before.p_cm_dot);
+        let r = model.effector_count();
+        let mut t = vec![0.0; 3 * r];
+        usm_core::allocation::allocation_matrix(&model, &before.psi, &frames, before.p_cm, &mut t);
+        let weights = h.scenario.control.allocation.as_ref().and_then(|a| a.weights.clone()).unwrap_or(vec![1.0; r]);
+        let by_hand = usm_core::allocation::allocate(&model, &t, &weights, tau);
+        assert_eq!(h.applied.effector_forces_n, by_hand.forces_n);
+        assert_eq!(h.sim().control().wrench_requested, tau, "the state shows the client's wrench");
+    }
+
+    /// Pause, resume, reset and the rate on the injected clock.
+    #[test]
+    fn pause_resume_reset_and_rate() {
+        let (mut h, c) = hosted_on("server", "realtime", serde_json::json!({}));
+        for _ in 0..5 {
+            c.advance(Duration::from_millis(10));
+            h.step(c.now());
+        }
+        assert!(h.pause().is_some() && h.pause().is_none());
+        assert!(!h.runs_on_clock());
+        assert!(h.resume(c.now()).is_some() && h.resume(c.now()).is_none());
+        assert!(h.set_real_time_factor(1e-300).is_err());
+        h.set_real_time_factor(2.0).unwrap();
+        assert_eq!(h.period(), Duration::from_millis(5));
+        h.reset();
+        assert_eq!(h.sim().state().step, 0);
+        assert_eq!(h.status, Status::Running);
     }
 
     #[test]

@@ -4,31 +4,37 @@
 //! at `deadline + period`, so that time does not drift. A step that ends after its next
 //! deadline counts as late; a simulation more than a second behind is resynchronised.
 //!
+//! Owns the worker threads, their queues and the publisher thread, and measures each
+//! worker's utilisation. Knows a simulation only as a [`Job`] (it depends on nothing else
+//! of the server): what a step does, how it is published and recorded is not its business.
+//!
 //! Bursts ([`Pacing`]): a worker sleeps at least a quantum between two wake-ups and then
 //! steps every simulation due within a coalescing window, so that a step runs up to one
 //! quantum after its deadline and never more than the window before it; the simulated
-//! result depends on neither. Two presets, measured on the 2-core machine (docs/performance-notes.md):
-//! - [`Pacing::COARSE`], when idle CPUs may halt (the default): 1 ms quantum, 0.5 ms window.
-//!   Each wake-up after an idle sleep there finds the caches cold (a step costs about 14 us
-//!   instead of 8), and back-to-back puts share Zenoh batches. The first 4 outputs of a burst
-//!   are published by the worker right after their step; the rest wait in their
-//!   simulations' outboxes until the burst ends and go through one publisher thread (at most
-//!   [`MAX_HELD`] per hand-off), so that a Zenoh put that blocks on a full transmit queue
-//!   never holds up this worker's other steps.
+//! result depends on neither. Two presets (their measurements: docs/performance-notes.md):
+//! - [`Pacing::COARSE`], when idle CPUs may halt (the default). Each wake-up after an idle
+//!   sleep finds the caches cold, and back-to-back puts share Zenoh batches. The first
+//!   outputs of a burst are published by the worker right after their step; the rest wait in
+//!   their simulations' outboxes until the burst ends and go through one publisher thread
+//!   (at most [`MAX_HELD`] per hand-off), so that a Zenoh put that blocks on a full transmit
+//!   queue never holds up this worker's other steps.
 //! - [`Pacing::FINE`], when usmd holds a CPU latency request (`--cpu-latency-us`; idle CPUs
-//!   poll): 0.2 ms quantum, 0.1 ms window, every output published right after its step.
-//!   Caches stay warm, and at 500 simulations the latency p50 drops from about 0.5 ms to
-//!   0.12-0.15 ms for the same late steps; with halting CPUs the same preset had more.
+//!   poll): a shorter quantum and window, every output published right after its step. The
+//!   caches stay warm and the latency falls for the same late steps; with halting CPUs the
+//!   same preset had more late steps.
 //!
 //! In both presets a worker that is catching up (a step starting more than a quantum plus
 //! [`BEHIND_MARGIN`] after its deadline) hands every output to the publisher thread: the
 //! catch-up bursts can fill Zenoh's transmit queue, and a put waiting for room there would
 //! stretch one stall into many late steps.
 //!
-//! After a stall (this worker preempted, the process stopped, the VM paused: measured here,
-//! 25-100 ms of both vCPUs every minute or two) a worker steps each simulation it finds late
-//! up to [`CATCH_UP_BATCH`] times in a row, while its data is in the caches, instead of
-//! going round every backlog in deadline order.
+//! After a stall (this worker preempted, the process stopped, the VM paused, which happens
+//! on shared machines) a worker steps each simulation it finds late up to
+//! [`CATCH_UP_BATCH`] times in a row, while its data is in the caches, instead of going
+//! round every backlog in deadline order.
+//!
+//! A worker stuck inside one step is replaced ([`Scheduler::replace_stuck`]); a worker that
+//! panics outside a step is restarted with its queue.
 //!
 //! Channel policy: each worker's inbox is an unbounded std channel of *commands to the
 //! worker* (schedule this simulation, stop), not of data: at most one message per
@@ -43,9 +49,10 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use parking_lot::Mutex;
-use usm_core::scenario::ClockMode;
 
-use crate::registry::Entry;
+use crate::threads::{join_until, panic_message};
+
+pub mod cpu_latency;
 
 /// How a worker groups its wake-ups and publications (see the module's documentation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -82,7 +89,7 @@ const MAX_HELD: usize = 64;
 enum Msg {
     /// Queue a simulation, with its schedule generation when it was sent: two messages in
     /// flight for one simulation (two quick rate changes) must not both be current.
-    Schedule(Arc<Entry>, u64),
+    Schedule(Arc<dyn Job>, u64),
     Stop,
 }
 
@@ -92,7 +99,7 @@ struct Due {
     /// The entry's schedule generation when queued: an older one is stale (the simulation
     /// was queued again, e.g. after a rate change moved its next deadline).
     generation: u64,
-    entry: Arc<Entry>,
+    entry: Arc<dyn Job>,
 }
 
 impl PartialEq for Due {
@@ -194,7 +201,7 @@ pub struct Scheduler {
     publisher_inside: Arc<Inside>,
     /// For the threads that replace stuck ones; dropped at stop (the publisher ends when
     /// every sender has gone).
-    publish_tx: Mutex<Option<Sender<Vec<Arc<Entry>>>>>,
+    publish_tx: Mutex<Option<Sender<Batch>>>,
     stopping: Arc<AtomicBool>,
     epoch: Instant,
     pacing: Pacing,
@@ -229,7 +236,7 @@ impl Scheduler {
         let epoch = Instant::now();
         let mut ws = Vec::new();
         let mut threads = Vec::new();
-        let (publish_tx, publish_rx) = channel::<Vec<Arc<Entry>>>();
+        let (publish_tx, publish_rx) = channel::<Vec<Arc<dyn Job>>>();
         let publisher_inside = Arc::new(Inside::new(epoch));
         let inside = publisher_inside.clone();
         let publisher = std::thread::Builder::new().name("usm-publisher".into()).spawn(move || {
@@ -359,10 +366,10 @@ impl Scheduler {
         self.workers.iter().enumerate().min_by_key(|(_, w)| w.seat.load.load(Ordering::Relaxed)).map_or(0, |(i, _)| i)
     }
 
-    pub fn schedule(&self, entry: Arc<Entry>) {
-        if let Some(w) = self.workers.get(entry.worker) {
-            let generation = entry.generation.load(Ordering::Acquire);
-            let _ = w.tx.send(Msg::Schedule(entry, generation));
+    pub fn schedule(&self, job: Arc<dyn Job>) {
+        if let Some(w) = self.workers.get(job.worker()) {
+            let generation = job.generation();
+            let _ = w.tx.send(Msg::Schedule(job, generation));
         }
     }
 
@@ -384,18 +391,6 @@ impl Scheduler {
     }
 }
 
-/// Join a thread that was asked to stop, waiting at most until `deadline`.
-pub(crate) fn join_until(t: JoinHandle<()>, deadline: Instant, what: &str) {
-    while !t.is_finished() && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    if t.is_finished() {
-        let _ = t.join();
-    } else {
-        tracing::warn!("{what} did not stop in time");
-    }
-}
-
 /// A worker's queue, kept across a restart and handed to a replacement thread.
 #[derive(Default)]
 struct WorkerQueue {
@@ -404,7 +399,7 @@ struct WorkerQueue {
 }
 
 impl WorkerQueue {
-    fn push(&mut self, deadline: Instant, generation: u64, entry: Arc<Entry>) {
+    fn push(&mut self, deadline: Instant, generation: u64, entry: Arc<dyn Job>) {
         self.seq += 1;
         self.heap.push(Due { deadline, seq: self.seq, generation, entry });
     }
@@ -415,7 +410,7 @@ fn spawn_worker(
     seat: Arc<Seat>,
     id: u64,
     inside: Arc<Inside>,
-    out: Sender<Vec<Arc<Entry>>>,
+    out: Sender<Vec<Arc<dyn Job>>>,
     stopping: Arc<AtomicBool>,
     pacing: Pacing,
 ) -> std::io::Result<JoinHandle<()>> {
@@ -439,14 +434,14 @@ fn supervise(
     index: usize,
     seat: &Seat,
     id: u64,
-    out: &Sender<Vec<Arc<Entry>>>,
+    out: &Sender<Vec<Arc<dyn Job>>>,
     inside: &Inside,
     stopping: &AtomicBool,
     pacing: Pacing,
 ) {
     // The simulation popped from the queue and not yet pushed back: if the worker panics,
     // this is the one it was working on.
-    let mut current: Option<Arc<Entry>> = None;
+    let mut current: Option<Arc<dyn Job>> = None;
     loop {
         let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             run_worker(seat, id, &mut current, out, inside, stopping, pacing);
@@ -456,14 +451,9 @@ fn supervise(
         RESTARTS.fetch_add(1, Ordering::Relaxed);
         let why = panic_message(panic.as_ref());
         if let Some(e) = current.take() {
-            tracing::error!(sim = %e.id, "usm-worker-{index} panicked working on it, restarted; the simulation is faulted: {why}");
-            let mut h = e.hosted.lock();
-            let o = h.fault_internal(&format!("panic in its worker: {why}"));
-            e.queued.store(false, Ordering::Release);
+            tracing::error!(sim = %e.name(), "usm-worker-{index} panicked working on it, restarted; the simulation is faulted: {why}");
+            e.fault(&format!("panic in its worker: {why}"));
             seat.load.fetch_sub(1, Ordering::Relaxed);
-            e.enqueue(o);
-            e.answer_steps(&Err(format!("simulation {} faulted: {why}", e.id)));
-            drop(h);
             let _ = out.send(vec![e]);
         } else {
             tracing::error!("usm-worker-{index} panicked, restarted: {why}");
@@ -474,8 +464,8 @@ fn supervise(
 fn run_worker(
     seat: &Seat,
     id: u64,
-    current: &mut Option<Arc<Entry>>,
-    out: &Sender<Vec<Arc<Entry>>>,
+    current: &mut Option<Arc<dyn Job>>,
+    out: &Sender<Vec<Arc<dyn Job>>>,
     inside: &Inside,
     stopping: &AtomicBool,
     pacing: Pacing,
@@ -483,7 +473,7 @@ fn run_worker(
     let Pacing { quantum, coalesce, publish_inline } = pacing;
     let load = &seat.load;
     // Simulations with outputs queued in their outbox during this burst.
-    let mut held: Vec<Arc<Entry>> = Vec::with_capacity(MAX_HELD);
+    let mut held: Vec<Arc<dyn Job>> = Vec::with_capacity(MAX_HELD);
     let mut last_wake = Instant::now();
     let mut burst_outputs = 0usize;
     let next_deadline = || seat.queue.lock().heap.peek().map(|d| d.deadline);
@@ -535,16 +525,7 @@ fn run_worker(
             Some(Msg::Schedule(e, generation)) => {
                 load.fetch_add(1, Ordering::Relaxed);
                 let now = Instant::now();
-                {
-                    // The window opens one period before the first deadline: the first step
-                    // is computed at the start of the interval it simulates.
-                    if let Some(mut h) = e.hosted.try_lock_for(crate::registry::LOCK_WAIT) {
-                        if h.runs_on_clock() {
-                            let period = h.period();
-                            h.start_rtf_window_at(now.checked_sub(period).unwrap_or(now));
-                        }
-                    }
-                }
+                e.queued_at(now);
                 seat.queue.lock().push(now, generation, e);
                 continue;
             }
@@ -563,14 +544,14 @@ fn run_worker(
             }
         };
         let Some(Due { deadline, entry, generation, .. }) = popped else { continue };
-        if generation != entry.generation.load(Ordering::Acquire) {
+        if generation != entry.generation() {
             // Superseded by a later Schedule of the same simulation.
             load.fetch_sub(1, Ordering::Relaxed);
             continue;
         }
         *current = Some(entry.clone());
         inside.enter();
-        let Ticked { mut next, mut produced, started, mut done, mut late } = tick(&entry, deadline);
+        let Ticked { mut next, mut produced, started, mut done, mut late } = entry.tick(deadline);
         // A late step means a stall (of this worker, of the process or of the whole VM):
         // step the same simulation again at once, while its data is in the caches, until
         // it is back on time or has had CATCH_UP_BATCH steps. Stepping every backlog in
@@ -579,7 +560,7 @@ fn run_worker(
         let mut batch = 1;
         while late && batch < CATCH_UP_BATCH {
             let Some(n) = next else { break };
-            let t = tick(&entry, n);
+            let t = entry.tick(n);
             (next, done, late) = (t.next, t.done, t.late);
             produced |= t.produced;
             batch += 1;
@@ -617,114 +598,56 @@ fn run_worker(
 
 /// Give the held simulations to the publisher thread, so that a Zenoh put that blocks (a
 /// full transmit queue) never holds up the steps of this worker's other simulations.
-fn hand_off(held: &mut Vec<Arc<Entry>>, out: &Sender<Vec<Arc<Entry>>>) {
+fn hand_off(held: &mut Vec<Arc<dyn Job>>, out: &Sender<Vec<Arc<dyn Job>>>) {
     if !held.is_empty() {
         let _ = out.send(std::mem::replace(held, Vec::with_capacity(MAX_HELD)));
     }
 }
 
-/// What [`tick`] did.
-struct Ticked {
+/// Simulations handed to the publisher thread at once.
+type Batch = Vec<Arc<dyn Job>>;
+
+/// What the scheduler needs of a simulation: where it runs, which schedule is current, one
+/// step, and its outputs. The registry's simulations implement it; the scheduler knows
+/// nothing else of them.
+pub trait Job: Send + Sync + 'static {
+    /// For logs.
+    fn name(&self) -> &str;
+    /// The worker it belongs to.
+    fn worker(&self) -> usize;
+    /// Its schedule generation: a queued turn of an older one is stale.
+    fn generation(&self) -> u64;
+    /// It just entered its worker's queue at `now` (its first deadline).
+    fn queued_at(&self, now: Instant);
+    /// One turn: a step of its clock or of a step request, due at `deadline`. A panic
+    /// inside the step must fault the job, not unwind into the worker.
+    fn tick(&self, deadline: Instant) -> Ticked;
+    /// Publish what its steps queued (on the worker or on the publisher thread).
+    fn flush(&self);
+    /// Its worker panicked while working on it: fault it, answer its waiters.
+    fn fault(&self, why: &str);
+}
+
+/// What a [`Job::tick`] did.
+#[derive(Debug, Clone, Copy)]
+pub struct Ticked {
     /// The next deadline; None when the simulation leaves the queue (deleted, paused,
     /// faulted, lockstep).
-    next: Option<Instant>,
+    pub next: Option<Instant>,
     /// Whether the step queued something in the simulation's outbox.
-    produced: bool,
+    pub produced: bool,
     /// When the step started and ended (the same instant when there was none to take).
-    started: Instant,
-    done: Instant,
+    pub started: Instant,
+    pub done: Instant,
     /// The step ended after its next deadline (real-time clock only).
-    late: bool,
+    pub late: bool,
 }
 
 impl Ticked {
-    fn none() -> Self {
+    /// A turn that took no step.
+    pub fn none() -> Self {
         let now = Instant::now();
         Self { next: None, produced: false, started: now, done: now, late: false }
-    }
-}
-
-/// One step of a scheduled simulation: of its clock, or of a step request (as fast as
-/// the worker's turns allow, one step per turn). A panic inside the step faults this
-/// simulation only (status, event, `usm_sim_panics_total`); the worker goes on.
-fn tick(entry: &Arc<Entry>, deadline: Instant) -> Ticked {
-    if entry.deleted.load(Ordering::Acquire) {
-        return Ticked::none();
-    }
-    let mut h = entry.hosted.lock();
-    if !h.is_scheduled() {
-        entry.queued.store(false, Ordering::Release);
-        return Ticked::none();
-    }
-    let requested = !h.runs_on_clock();
-    let period = h.period();
-    let start = Instant::now();
-    let stepped = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        if requested {
-            h.step_pending(start)
-        } else {
-            h.step(start)
-        }
-    }));
-    let out = match stepped {
-        Ok(out) => out,
-        Err(panic) => {
-            PANICS.fetch_add(1, Ordering::Relaxed);
-            let why = panic_message(panic.as_ref());
-            tracing::error!(sim = %entry.id, "panic in a step, the simulation is faulted: {why}");
-            h.fault_internal(&format!("panic in its step: {why}"))
-        }
-    };
-    // A fast clock and step requests run as fast as the turns come round.
-    let fast = requested || h.clock == ClockMode::Fast;
-    let done = Instant::now();
-    h.note_step_cost(done.saturating_duration_since(start).as_secs_f64());
-    let late = !fast && done > deadline + period;
-    let next = if fast {
-        done
-    } else {
-        if late {
-            h.late_steps += 1;
-        }
-        let next = deadline + period;
-        if done > next + Duration::from_secs(1) {
-            // Far behind (machine overloaded, process stopped): do not burst to catch up.
-            done
-        } else {
-            next
-        }
-    };
-    let keep = h.is_scheduled();
-    if !keep {
-        entry.queued.store(false, Ordering::Release);
-    }
-    let mut produced = !out.is_empty();
-    entry.enqueue(out);
-    if requested && h.steps_pending() == 0 {
-        // The request's last step (or a fault ended it): answered after its state.
-        let info = entry.info_of(&h);
-        produced |= entry.answer_steps(&Ok(info));
-    }
-    drop(h);
-    Ticked { next: keep.then_some(next), produced, started: start, done, late }
-}
-
-/// Panics caught in simulation steps since the start (`/metrics`).
-static PANICS: AtomicU64 = AtomicU64::new(0);
-
-/// Panics caught in simulation steps since the server started.
-pub fn panics_caught() -> u64 {
-    PANICS.load(Ordering::Relaxed)
-}
-
-/// The text of a panic's payload.
-pub(crate) fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
-    if let Some(s) = panic.downcast_ref::<&str>() {
-        (*s).to_owned()
-    } else if let Some(s) = panic.downcast_ref::<String>() {
-        s.clone()
-    } else {
-        "a panic without a message".to_owned()
     }
 }
 

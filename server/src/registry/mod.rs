@@ -5,10 +5,14 @@
 //! holds another while the simulation is scheduled. Deleting removes it from the map and
 //! marks it deleted; the worker drops its reference at the next tick, and the liveliness
 //! token and publishers go with the last reference.
+//!
+//! Owns the map of simulations, admission (limits, measured capacity) and the operations
+//! REST and Zenoh share; one simulation is an [`Entry`] (`entry.rs`). It hands the
+//! scheduler [`Entry`]s as jobs; it knows nothing of HTTP.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -16,227 +20,17 @@ use parking_lot::{Mutex, RwLock};
 use usm_core::Scenario;
 use usm_proto::v1::{self, EventKind};
 use usm_proto::Message;
-use zenoh::Wait;
 
+pub use self::entry::{panics_caught, Entry, StepDone, COMMAND_LOCK_WAIT, LOCK_WAIT, VIEW_LOCK_WAIT};
+pub use self::error::RegistryError;
 use crate::config::Limits;
-use crate::hosted::{Hosted, StepOutput};
-use crate::keys;
-use crate::record::{utc_stamp, wall_ns, Recorder, Recording, SessionFile, SessionInfo};
+use crate::hosting::clock::wall_ns;
+use crate::hosting::{Hosted, StepOutput};
+use crate::recording::{utc_stamp, Recorder, Recording, SessionFile, SessionInfo};
 use crate::scheduler::Scheduler;
 
-/// Told how a step request ended: the simulation's info after its last step, or why it
-/// was cancelled. Called once, by whoever publishes the request's last state, after it.
-pub type StepDone = Box<dyn FnOnce(Result<v1::SimInfo, String>) + Send>;
-
-/// One hosted simulation with its bus handles.
-#[derive(Debug)]
-pub struct Entry {
-    pub id: String,
-    server_id: Arc<str>,
-    pub hosted: Mutex<Hosted>,
-    state_pub: zenoh::pubsub::Publisher<'static>,
-    events_pub: zenoh::pubsub::Publisher<'static>,
-    _token: zenoh::liveliness::LivelinessToken,
-    /// The worker this simulation is assigned to.
-    pub worker: usize,
-    /// Whether the worker currently holds it in its queue; read and written under
-    /// `hosted`'s lock so that resume and the worker agree.
-    pub queued: AtomicBool,
-    /// Bumped to queue the simulation again while it is queued (its worker then drops the
-    /// older place): after a rate change, the next deadline is one new period away.
-    pub generation: AtomicU64,
-    pub deleted: AtomicBool,
-    /// What was produced and not yet published, in the order it was produced: the scheduler
-    /// publishes a burst's states after the burst, and anyone else publishing for this
-    /// simulation sends these first, so that a subscriber never sees a state older than
-    /// the one before it.
-    outbox: Mutex<Outbox>,
-    /// Held by whoever is publishing the outbox, across the puts (not `outbox` itself: a
-    /// worker queueing a step must never wait for Zenoh).
-    publishing: Mutex<()>,
-    /// Who waits for the step request in progress (REST handlers, Zenoh queries); only
-    /// changed under `hosted`'s lock.
-    step_waiters: Mutex<Waiters>,
-    /// The last summary taken, answered while `hosted` is held by a step that does not return.
-    snapshot: Mutex<Option<v1::SimInfo>>,
-}
-
-/// How long a request or a Zenoh query waits for a simulation's lock before it answers
-/// without it: a step holds it for microseconds; one that does not return (stuck) must not
-/// hold every request that names the simulation, or every listing.
-pub const LOCK_WAIT: Duration = Duration::from_millis(250);
-/// The same for a view (a summary, a listing, a metrics row), often on the HTTP runtime's
-/// threads: a step is over long before it; past it the last summary taken is answered.
-pub const VIEW_LOCK_WAIT: Duration = Duration::from_millis(20);
-/// The same for a command, on Zenoh's receiving thread (shared by every simulation's
-/// commands): a command that finds its simulation stuck for longer is dropped.
-pub const COMMAND_LOCK_WAIT: Duration = Duration::from_millis(5);
-
-impl Entry {
-    /// The simulation's lock, within `wait`; else the request is refused (503: try again).
-    pub fn lock_for(&self, wait: Duration) -> Result<parking_lot::MutexGuard<'_, Hosted>, RegistryError> {
-        self.hosted.try_lock_for(wait).ok_or_else(|| {
-            RegistryError::Busy(format!(
-                "simulation {} is inside a step that has not returned (its worker was taken over); try again later",
-                self.id
-            ))
-        })
-    }
-
-    /// Its summary: fresh, or the last one taken while a step that does not return holds it.
-    pub fn summary_view(&self) -> v1::SimInfo {
-        if let Some(h) = self.hosted.try_lock_for(VIEW_LOCK_WAIT) {
-            let s = h.summary(&self.server_id);
-            drop(h);
-            *self.snapshot.lock() = Some(s.clone());
-            return s;
-        }
-        self.snapshot.lock().clone().unwrap_or_else(|| v1::SimInfo { sim_id: self.id.clone(), ..Default::default() })
-    }
-}
-
-/// The waiters of a step request (a newtype for `Debug`).
-#[derive(Default)]
-struct Waiters(Vec<StepDone>);
-
-impl std::fmt::Debug for Waiters {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{} waiter(s)", self.0.len())
-    }
-}
-
-/// Most outputs an outbox keeps: past it the oldest state without events is dropped (the
-/// publisher fell behind; states, like Zenoh's droppable samples, may be lost, events not).
-const MAX_OUTBOX: usize = 256;
-
-/// The outputs of one simulation not yet published: first in, first out, bounded by
-/// [`MAX_OUTBOX`] for states (an output that carries events is never dropped); and the
-/// step requests that ended, answered after the outputs queued before them.
-#[derive(Default)]
-struct Outbox {
-    outputs: Vec<StepOutput>,
-    answers: Vec<Answer>,
-}
-
-/// A step request's waiter with what it is to be told.
-type Answer = (StepDone, Result<v1::SimInfo, String>);
-
-impl std::fmt::Debug for Outbox {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Outbox").field("outputs", &self.outputs.len()).field("answers", &self.answers.len()).finish()
-    }
-}
-
-impl Outbox {
-    fn push(&mut self, out: StepOutput) {
-        if out.is_empty() {
-            return;
-        }
-        if self.outputs.len() >= MAX_OUTBOX {
-            if let Some(i) = self.outputs.iter().position(|o| o.events.is_empty()) {
-                self.outputs.remove(i);
-            }
-        }
-        self.outputs.push(out);
-    }
-
-    fn take(&mut self) -> (Vec<StepOutput>, Vec<Answer>) {
-        (std::mem::take(&mut self.outputs), std::mem::take(&mut self.answers))
-    }
-}
-
-impl Entry {
-    /// Queue what a step or a command produced; call it with `hosted` locked, so that the
-    /// queue is in the order the outputs were made.
-    pub fn enqueue(&self, out: StepOutput) {
-        self.outbox.lock().push(out);
-    }
-
-    /// Answer the waiters of the step request in progress (after the outputs queued so far);
-    /// call it with `hosted` locked.
-    /// Returns whether anyone was waiting (an answer is then queued).
-    pub fn answer_steps(&self, result: &Result<v1::SimInfo, String>) -> bool {
-        let waiters = std::mem::take(&mut self.step_waiters.lock().0);
-        if waiters.is_empty() {
-            return false;
-        }
-        let mut outbox = self.outbox.lock();
-        for w in waiters {
-            outbox.answers.push((w, result.clone()));
-        }
-        true
-    }
-
-    /// What the step request in progress ended with, for [`Entry::answer_steps`]: the info.
-    pub fn info_of(&self, h: &Hosted) -> v1::SimInfo {
-        h.info(&self.server_id)
-    }
-
-    /// Publish everything queued, in order.
-    pub fn flush(&self) {
-        // Two flushes never interleave their messages.
-        let _publishing = self.publishing.lock();
-        let (outbox, answers) = self.outbox.lock().take();
-        for out in outbox {
-            if let Some(s) = out.state {
-                if let Err(e) = self.state_pub.put(s.into_encoded()).wait() {
-                    tracing::warn!(sim = %self.id, "publishing state: {e}");
-                }
-            }
-            for ev in out.events {
-                self.put_event(&ev);
-            }
-        }
-        for (done, result) in answers {
-            done(result);
-        }
-    }
-
-    /// Publish what a step or a command produced, after anything still queued.
-    pub fn publish(&self, out: StepOutput) {
-        self.enqueue(out);
-        self.flush();
-    }
-
-    pub fn publish_event(&self, ev: v1::Event) {
-        self.publish(StepOutput { state: None, events: vec![ev] });
-    }
-
-    fn put_event(&self, ev: &v1::Event) {
-        if let Err(e) = self.events_pub.put(ev.encode_to_vec()).wait() {
-            tracing::warn!(sim = %self.id, "publishing event: {e}");
-        }
-    }
-}
-
-/// Why an operation failed; the REST layer maps these to problem details.
-#[derive(Debug, thiserror::Error)]
-pub enum RegistryError {
-    #[error("{0}")]
-    Scenario(#[from] usm_core::ScenarioError),
-    #[error("no simulation {0:?} on this server")]
-    NotFound(String),
-    #[error("limit reached: {what} (limit {limit})")]
-    Limit { what: &'static str, field: &'static str, limit: String },
-    #[error("{0}")]
-    Conflict(String),
-    #[error("{0}")]
-    Forbidden(String),
-    /// The simulation alone needs more CPU than a scheduler worker has (422, naming the
-    /// field to lower).
-    #[error("{1}")]
-    TooHeavy(&'static str, String),
-    /// The simulation's lock is held by a step that does not return (503: try again).
-    #[error("{0}")]
-    Busy(String),
-    /// The server has no CPU left for this (429): its realtime simulations would get late.
-    #[error("the server is full: {0}")]
-    Full(String),
-    #[error("zenoh: {0}")]
-    Bus(String),
-    #[error("recording: {0}")]
-    Recording(String),
-}
+mod entry;
+mod error;
 
 /// A control operation (steps are [`Registry::step`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -257,15 +51,15 @@ pub struct Registry {
     pub session: zenoh::Session,
     sims: RwLock<BTreeMap<String, Arc<Entry>>>,
     next_id: AtomicU64,
-    pub scheduler: Scheduler,
+    scheduler: Arc<Scheduler>,
     /// Servers seen alive on the bus (liveliness), ours included.
     pub live_servers: RwLock<std::collections::BTreeSet<String>>,
     pub started: Instant,
-    pub recorder: Arc<Recorder>,
+    recorder: Arc<Recorder>,
     /// Where recordings are written; REST serves files from here only.
     pub record_dir: PathBuf,
     /// Replays started over REST, by their simulation id.
-    pub replays: Mutex<BTreeMap<String, crate::replay::Replay>>,
+    replays: Mutex<BTreeMap<String, crate::replay::Replay>>,
     /// Test failpoints (`USMD_FAILPOINTS`), none in normal use.
     pub failpoints: crate::config::Failpoints,
 }
@@ -331,7 +125,7 @@ impl Registry {
         server_id: String,
         limits: Limits,
         session: zenoh::Session,
-        scheduler: Scheduler,
+        scheduler: Arc<Scheduler>,
         recorder: Arc<Recorder>,
         record_dir: PathBuf,
     ) -> Self {
@@ -376,7 +170,7 @@ impl Registry {
         // The details (with the server's paths) go to the log; the answer names the file only.
         let file = SessionFile::create(&path, &info, h.sim().model().clone()).map_err(|e| {
             tracing::error!("opening a recording: {e}");
-            RegistryError::Recording(crate::record::scrub_path(&e.to_string(), &path))
+            RegistryError::Recording(crate::recording::scrub_path(&e.to_string(), &path))
         })?;
         self.recorder.attach_limited(file, self.limits.recording()).map_err(|e| RegistryError::Recording(e.to_string()))
     }
@@ -390,7 +184,7 @@ impl Registry {
         }
         let rec = self.open_recording(&h)?;
         let name = rec.name();
-        h.start_recording(rec);
+        h.start_recording(Box::new(rec));
         let ev = h.event(EventKind::Recording, format!("recording to {name}"), "start");
         h.record_event(&ev);
         drop(h);
@@ -404,7 +198,7 @@ impl Registry {
         let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
         let (rec, ev) = {
             let mut h = entry.lock_for(LOCK_WAIT)?;
-            let Some(name) = h.recording().map(Recording::name) else {
+            let Some(name) = h.recording().map(|r| r.name()) else {
                 return Err(RegistryError::Conflict(format!("simulation {id} is not recording")));
             };
             let ev = h.event(EventKind::Recording, format!("recording to {name} stopped"), "stop");
@@ -416,9 +210,24 @@ impl Registry {
         let name = rec.name();
         match rec.close(CLOSE_TIMEOUT) {
             Ok(()) => Ok((name, true)),
-            Err(crate::record::CloseError::Pending(_)) => Ok((name, false)),
-            Err(crate::record::CloseError::Failed(why)) => Err(RegistryError::Recording(why)),
+            Err(crate::hosting::CloseError::Pending(_)) => Ok((name, false)),
+            Err(crate::hosting::CloseError::Failed(why)) => Err(RegistryError::Recording(why)),
         }
+    }
+
+    /// The scheduler's workers as `/metrics` shows them.
+    pub fn worker_stats(&self) -> Vec<crate::scheduler::WorkerStats> {
+        self.scheduler.stats()
+    }
+
+    /// A view of every replay.
+    pub fn replay_views<T>(&self, view: impl Fn(&crate::replay::Replay) -> T) -> Vec<T> {
+        self.replays.lock().values().map(view).collect()
+    }
+
+    /// A view of one replay, if it runs.
+    pub fn replay_view<T>(&self, id: &str, view: impl FnOnce(&crate::replay::Replay) -> T) -> Option<T> {
+        self.replays.lock().get(id).map(view)
     }
 
     pub fn get(&self, id: &str) -> Option<Arc<Entry>> {
@@ -487,36 +296,16 @@ impl Registry {
                 });
             }
         }
-        let bus = |e: zenoh::Error| RegistryError::Bus(e.to_string());
-        // Not express: at hundreds of simulations, batching is what keeps the bus cheap.
-        let state_pub = self.session.declare_publisher(keys::state(&id)).wait().map_err(bus)?;
-        let events_pub = self.session.declare_publisher(keys::events(&id)).wait().map_err(bus)?;
-        let token = self.session.liveliness().declare_token(keys::sim_root(&id)).wait().map_err(bus)?;
         // Opened last of what can fail before the simulation is in the map; removed again
         // if it does not get there, so that a failed create leaves no file behind.
         if record {
             let rec = self.open_recording(&hosted)?;
-            hosted.start_recording(rec);
+            hosted.start_recording(Box::new(rec));
         }
         let scheduled = hosted.is_scheduled();
         let created = hosted.event(EventKind::Created, format!("created from scenario {:?}", hosted.scenario.name), "");
         hosted.record_event(&created);
-        let entry = Arc::new(Entry {
-            id: id.clone(),
-            server_id: Arc::from(self.server_id.as_str()),
-            hosted: Mutex::new(hosted),
-            state_pub,
-            events_pub,
-            _token: token,
-            worker,
-            queued: AtomicBool::new(false),
-            generation: AtomicU64::new(0),
-            deleted: AtomicBool::new(false),
-            outbox: Mutex::new(Outbox::default()),
-            publishing: Mutex::new(()),
-            step_waiters: Mutex::new(Waiters::default()),
-            snapshot: Mutex::new(None),
-        });
+        let entry = Arc::new(Entry::new(hosted, &self.server_id, &self.session, worker)?);
         {
             let mut sims = self.sims.write();
             if sims.len() >= l.max_sims {
@@ -644,7 +433,7 @@ impl Registry {
             // A delete answers soon: a file still being written is finished after its backlog.
             match rec.close(DELETE_CLOSE_WAIT) {
                 Ok(()) => {}
-                Err(e @ crate::record::CloseError::Pending(_)) => tracing::warn!(sim = %id, "{e}"),
+                Err(e @ crate::hosting::CloseError::Pending(_)) => tracing::warn!(sim = %id, "{e}"),
                 Err(e) => tracing::error!(sim = %id, "closing recording {name}: {e}"),
             }
         }
@@ -666,7 +455,7 @@ impl Registry {
                 Some("pause")
             }
             Control::Resume => {
-                if h.status == crate::hosted::Status::Paused {
+                if h.status == crate::hosting::Status::Paused {
                     // Not counted while paused: admitted again on resume.
                     let would = h.load_cores_at(h.real_time_factor);
                     drop(h);
@@ -732,7 +521,7 @@ impl Registry {
         let entry = self.get(id).ok_or_else(|| RegistryError::NotFound(id.to_owned()))?;
         let mut h = entry.lock_for(LOCK_WAIT)?;
         h.request_steps(u64::from(steps)).map_err(RegistryError::Conflict)?;
-        entry.step_waiters.lock().0.push(done);
+        entry.wait_steps(done);
         if !entry.queued.swap(true, Ordering::AcqRel) {
             self.scheduler.schedule(entry.clone());
         }
@@ -769,7 +558,7 @@ impl Registry {
                 limit: format!("{limit} bytes"),
             },
             crate::replay::ReplayError::Option(se) => RegistryError::Scenario(se),
-            e => RegistryError::Conflict(crate::record::scrub_path(&e.to_string(), &path)),
+            e => RegistryError::Conflict(crate::recording::scrub_path(&e.to_string(), &path)),
         })?;
         let out = (replay.sim_id.clone(), replay.replay_id.clone(), replay.messages);
         let mut replays = self.replays.lock();
@@ -799,50 +588,5 @@ impl Registry {
         for e in all {
             e.deleted.store(true, Ordering::Release);
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn state(step: u64) -> StepOutput {
-        StepOutput { state: Some(v1::State { step, ..Default::default() }.into()), events: Vec::new() }
-    }
-
-    fn steps(outs: &[StepOutput]) -> Vec<u64> {
-        outs.iter().map(|o| o.state.as_ref().map_or(u64::MAX, |s| s.msg.step)).collect()
-    }
-
-    #[test]
-    fn outbox_keeps_the_order_of_production_and_skips_empty_outputs() {
-        let mut o = Outbox::default();
-        o.push(state(1));
-        o.push(StepOutput::default());
-        o.push(StepOutput { state: None, events: vec![v1::Event { message: "paused".into(), ..Default::default() }] });
-        o.push(state(2));
-        let (out, _) = o.take();
-        assert_eq!(steps(&out), [1, u64::MAX, 2]);
-        assert_eq!(out[1].events[0].message, "paused");
-        assert!(o.take().0.is_empty());
-    }
-
-    #[test]
-    fn a_full_outbox_drops_its_oldest_plain_state_never_an_event() {
-        let mut o = Outbox::default();
-        let ev = v1::Event { message: "reset".into(), ..Default::default() };
-        o.push(StepOutput { state: Some(v1::State { step: 0, ..Default::default() }.into()), events: vec![ev] });
-        for k in 1..=(MAX_OUTBOX as u64 + 10) {
-            o.push(state(k));
-        }
-        let (out, _) = o.take();
-        assert_eq!(out.len(), MAX_OUTBOX);
-        // The event-carrying output stays at the head and the newest MAX_OUTBOX - 1 states
-        // follow it: states 1..=11 were dropped.
-        assert_eq!(out[0].events.len(), 1);
-        let kept = steps(&out[1..]);
-        assert_eq!(kept.first(), Some(&12));
-        assert_eq!(kept.last(), Some(&(MAX_OUTBOX as u64 + 10)));
-        assert!(kept.windows(2).all(|w| w[0] + 1 == w[1]));
     }
 }

@@ -1,0 +1,124 @@
+//! `/v1/replays`: start, list, view and stop replays of recordings on Zenoh.
+
+use axum::body::Body;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use super::common::{join_failed, json_object, read_body, ApiState, Problem};
+use super::recordings::{bad_name, check_recording_name};
+use super::sims::SimKeys;
+
+/// A replay to start: a recording of this server's record directory.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayRequest {
+    /// The recording's file name (see `/v1/recordings`).
+    #[schema(pattern = r"^[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*\.mcap$")]
+    pub recording: String,
+    /// Speed relative to the recording (default 1).
+    #[schema(minimum = 0.001, maximum = 10000.0)]
+    pub rate: Option<f64>,
+    /// Start again at the end (default false).
+    #[serde(rename = "loop")]
+    pub looped: Option<bool>,
+    /// Simulated times [s] to start and end at (`end` not before `start`).
+    #[schema(minimum = 0.0, maximum = 3.2e8)]
+    pub start: Option<f64>,
+    #[schema(minimum = 0.0, maximum = 3.2e8)]
+    pub end: Option<f64>,
+    /// Key suffixes to replay (default `state`, `events`).
+    pub topics: Option<Vec<String>>,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+pub struct ReplayView {
+    /// The id its keys use: `{recorded sim id}.replay{tag}`.
+    pub id: String,
+    pub replay_id: String,
+    pub recording: String,
+    pub recorded_sim: String,
+    pub messages: usize,
+    pub published: u64,
+    pub position_s: f64,
+    pub finished: bool,
+    pub keys: SimKeys,
+}
+
+pub(super) fn replay_view(r: &crate::replay::Replay) -> ReplayView {
+    ReplayView {
+        id: r.sim_id.clone(),
+        replay_id: r.replay_id.clone(),
+        recording: std::path::Path::new(&r.file)
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        recorded_sim: r.recorded_id.clone(),
+        messages: r.messages,
+        published: r.published(),
+        position_s: r.position_s(),
+        finished: r.is_finished(),
+        keys: SimKeys::of(&r.sim_id),
+    }
+}
+
+/// Replay a recording over Zenoh (paced by its recorded simulation time, scaled by `rate`);
+/// pause, resume and seek it through its `control` queryable.
+#[utoipa::path(post, path = "/v1/replays", request_body = ReplayRequest,
+    responses((status = 201, body = ReplayView), (status = 404, description = "no such recording"), (status = 409, description = "the recording cannot be replayed (unreadable, or nothing on the topics in the window)"), (status = 422, description = "an option out of its range, or a file or message over the server's limits"), (status = 429, description = "--max-replays replays are running")))]
+pub(super) async fn create_replay(State(st): State<ApiState>, body: Body) -> Response {
+    let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
+    let req: ReplayRequest = match json_object(&bytes) {
+        Ok(r) => r,
+        Err(e) => return Problem::new(StatusCode::BAD_REQUEST, format!("replay request: {e}")).into_response(),
+    };
+    if let Err(why) = check_recording_name(&req.recording) {
+        return bad_name("recording", why);
+    }
+    let opts = crate::replay::ReplayOptions {
+        rate: req.rate.unwrap_or(1.0),
+        looped: req.looped.unwrap_or(false),
+        start_s: req.start,
+        end_s: req.end,
+        topics: req.topics.unwrap_or_default(),
+        max_message_bytes: None, // the registry sets its transport's
+    };
+    let reg = st.registry.clone();
+    match tokio::task::spawn_blocking(move || reg.start_replay(&req.recording, opts)).await {
+        Ok(Ok((id, _, _))) => match st.registry.replay_view(&id, replay_view) {
+            Some(v) => (StatusCode::CREATED, Json(v)).into_response(),
+            None => Problem::new(StatusCode::NOT_FOUND, format!("replay {id} ended")).into_response(),
+        },
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => join_failed("replay", &e),
+    }
+}
+
+#[utoipa::path(get, path = "/v1/replays", responses((status = 200, body = Vec<ReplayView>)))]
+pub(super) async fn list_replays(State(st): State<ApiState>) -> Json<Vec<ReplayView>> {
+    Json(st.registry.replay_views(replay_view))
+}
+
+#[utoipa::path(get, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 200, body = ReplayView), (status = 404, description = "no such replay")))]
+pub(super) async fn get_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    match st.registry.replay_view(&id, replay_view) {
+        Some(v) => Json(v).into_response(),
+        None => Problem::new(StatusCode::NOT_FOUND, format!("no replay {id:?}")).into_response(),
+    }
+}
+
+#[utoipa::path(delete, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 204, description = "stopped"), (status = 404, description = "no such replay")))]
+pub(super) async fn delete_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
+    let reg = st.registry.clone();
+    match tokio::task::spawn_blocking(move || reg.stop_replay(&id)).await {
+        Ok(Ok(())) => StatusCode::NO_CONTENT.into_response(),
+        Ok(Err(e)) => Problem::from(e).into_response(),
+        Err(e) => join_failed("replay", &e),
+    }
+}
