@@ -80,9 +80,19 @@ pub(super) fn check_origin(st: &ApiState, req: &Request, mutating: bool) -> Resu
 /// Host and origin rules, bearer token on mutating requests, body size limit with a JSON
 /// answer.
 pub(super) async fn guard(State(st): State<ApiState>, req: Request, next: Next) -> Response {
+    // A refusal leaves the request's body unread, and hyper then closes the connection:
+    // the answer must say so, or a client's next request on it is lost.
+    let has_body = req.headers().contains_key(header::TRANSFER_ENCODING)
+        || req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).is_some_and(|v| v.trim() != "0");
+    let refuse = |mut r: Response| {
+        if has_body {
+            r.headers_mut().insert(header::CONNECTION, header::HeaderValue::from_static("close"));
+        }
+        r
+    };
     let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
     if let Err(r) = check_origin(&st, &req, mutating) {
-        return r;
+        return refuse(r);
     }
     if mutating {
         if let Some(token) = &st.api_token {
@@ -97,7 +107,7 @@ pub(super) async fn guard(State(st): State<ApiState>, req: Request, next: Next) 
                     Problem::new(StatusCode::UNAUTHORIZED, "this endpoint needs 'Authorization: Bearer <token>'")
                         .into_response();
                 r.headers_mut().insert(header::WWW_AUTHENTICATE, header::HeaderValue::from_static("Bearer"));
-                return r;
+                return refuse(r);
             }
         }
     }
@@ -106,10 +116,27 @@ pub(super) async fn guard(State(st): State<ApiState>, req: Request, next: Next) 
         req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<usize>().ok())
     {
         if len > limit {
-            return too_large(limit);
+            return refuse(too_large(limit));
         }
     }
-    next.run(req).await
+    if !has_body {
+        return next.run(req).await;
+    }
+    // Read the body here (within the limit; the listener's timeouts bound the wait), so that
+    // a handler that answers without reading it (an unknown id, an endpoint that takes no
+    // body) leaves nothing unread on the connection.
+    let (parts, body) = req.into_parts();
+    match axum::body::to_bytes(body, limit).await {
+        Ok(bytes) => next.run(Request::from_parts(parts, axum::body::Body::from(bytes))).await,
+        // Longer than the limit (a chunked body says so only as it comes), or cut off.
+        Err(e) => refuse(
+            Problem::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                format!("the request body was not read within the limit of {limit} bytes: {e}"),
+            )
+            .into_response(),
+        ),
+    }
 }
 
 pub(super) fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {

@@ -393,6 +393,72 @@ fn with_an_api_token_the_zenoh_side_is_protected_too() {
 
 /// Issue 16: HTTP had no idle timeout and no connection cap: a client that opens
 /// connections and never finishes its headers held them for ever.
+/// Reads one HTTP/1.1 response (headers and a Content-Length body) from a kept-alive
+/// connection: (status, lower-cased headers), or None when the server closed it.
+fn read_response(s: &mut TcpStream) -> Option<(u16, String)> {
+    let mut data = Vec::new();
+    let mut buf = [0u8; 65536];
+    while !data.windows(4).any(|w| w == b"\r\n\r\n") {
+        match s.read(&mut buf) {
+            Ok(0) | Err(_) => return None,
+            Ok(n) => data.extend_from_slice(&buf[..n]),
+        }
+    }
+    let text = String::from_utf8_lossy(&data).into_owned();
+    let (head, rest) = text.split_once("\r\n\r\n").unwrap();
+    let head = head.to_ascii_lowercase();
+    let len: usize =
+        head.lines().find_map(|l| l.strip_prefix("content-length:").map(|v| v.trim().parse().unwrap())).unwrap_or(0);
+    let mut got = rest.len();
+    while got < len {
+        match s.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => got += n,
+        }
+    }
+    let status = head.split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    Some((status, head))
+}
+
+/// Found by the soak: a request refused before its body was read (a foreign origin, no
+/// token, a body the endpoint does not take) left the body unread, and the server then
+/// closed the kept-alive connection without saying so; the client's next request on it
+/// failed (1 of 41,854 requests). Now the body is read (within the limit) or the answer
+/// says `Connection: close`.
+#[test]
+fn a_refused_request_with_a_late_body_never_costs_the_next_request() {
+    let server = Server::start("keepalive", &["--api-token", "s3cret"]);
+    let addr = server.http.trim_start_matches("http://").to_owned();
+    let body = format!("{{\"name\": \"{}\"}}", "x".repeat(3000));
+    let refusals: [(&str, &str); 4] = [
+        ("/v1/sims", "Origin: http://evil.example\r\nAuthorization: Bearer s3cret\r\n"),
+        ("/v1/sims", ""),
+        ("/v1/sims/keepalive-0/pause", "Authorization: Bearer s3cret\r\n"),
+        ("/v1/nothing/here", "Authorization: Bearer s3cret\r\n"),
+    ];
+    for (path, extra) in refusals {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.set_read_timeout(Some(T)).unwrap();
+        let head = format!(
+            "POST {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\n{extra}Content-Length: {}\r\n\r\n",
+            body.len()
+        );
+        s.write_all(head.as_bytes()).unwrap();
+        // The body comes in a later segment, as from a client that writes it separately.
+        std::thread::sleep(Duration::from_millis(50));
+        let _ = s.write_all(body.as_bytes());
+        let (status, head) = read_response(&mut s).expect("an answer");
+        assert!((400..500).contains(&status), "{path}: {status}");
+        if head.contains("connection: close") {
+            continue; // said so: a client opens a new connection
+        }
+        let next = format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\n\r\n");
+        let sent = s.write_all(next.as_bytes());
+        let answer = sent.ok().and_then(|()| read_response(&mut s));
+        assert_eq!(answer.map(|a| a.0), Some(200), "{path}: the connection closed after {status} without saying so");
+    }
+}
+
 #[test]
 fn idle_http_connections_are_closed_and_capped() {
     let server = Server::start("slowloris", &["--http-idle-timeout", "1", "--max-connections", "4"]);
