@@ -76,6 +76,9 @@ pub struct ServeArgs {
     /// Most recording downloads at once (default 8).
     #[arg(long, env = "USMD_MAX_DOWNLOADS")]
     pub max_downloads: Option<usize>,
+    /// Most browser pages streaming live states at once (`/v1/live`, default 32).
+    #[arg(long, env = "USMD_MAX_LIVE_PAGES")]
+    pub max_live_pages: Option<usize>,
     /// Largest recording [bytes of messages, before compression] (default 4 GiB); a
     /// recording that reaches it is closed with an event.
     #[arg(long, env = "USMD_MAX_RECORDING_BYTES")]
@@ -142,6 +145,7 @@ pub struct FileConfig {
     pub max_worker_utilisation: Option<f64>,
     pub max_replays: Option<usize>,
     pub max_downloads: Option<usize>,
+    pub max_live_pages: Option<usize>,
     pub max_recording_bytes: Option<u64>,
     pub max_recording_s: Option<f64>,
     pub max_replay_file_bytes: Option<u64>,
@@ -171,6 +175,7 @@ pub struct Limits {
     pub max_worker_utilisation: f64,
     pub max_replays: usize,
     pub max_downloads: usize,
+    pub max_live_pages: usize,
     pub max_recording_bytes: u64,
     pub max_recording_s: f64,
     pub max_replay_file_bytes: u64,
@@ -190,6 +195,7 @@ impl Default for Limits {
             max_worker_utilisation: 0.9,
             max_replays: 16,
             max_downloads: 8,
+            max_live_pages: 32,
             max_recording_bytes: 4 << 30,
             max_recording_s: 86_400.0,
             max_replay_file_bytes: 1 << 30,
@@ -360,6 +366,7 @@ impl ServeConfig {
                     .unwrap_or(d.max_worker_utilisation),
                 max_replays: args.max_replays.or(file.max_replays).unwrap_or(d.max_replays),
                 max_downloads: args.max_downloads.or(file.max_downloads).unwrap_or(d.max_downloads).max(1),
+                max_live_pages: args.max_live_pages.or(file.max_live_pages).unwrap_or(d.max_live_pages).max(1),
                 max_recording_bytes: args
                     .max_recording_bytes
                     .or(file.max_recording_bytes)

@@ -15,12 +15,10 @@ use crate::registry::Registry;
 use crate::scheduler::{Pacing, Scheduler};
 
 /// The paper's four cases, started by `--demo`.
-pub const DEMO_SCENARIOS: [(&str, &str); 4] = [
-    ("paper-case-1", include_str!("../../scenarios/paper-case-1.json")),
-    ("paper-case-2", include_str!("../../scenarios/paper-case-2.json")),
-    ("paper-case-3", include_str!("../../scenarios/paper-case-3.json")),
-    ("paper-case-4", include_str!("../../scenarios/paper-case-4.json")),
-];
+pub const DEMO_SCENARIOS: [(&str, &str); 4] = {
+    let s = crate::http::web::SHIPPED_SCENARIOS;
+    [s[0], s[1], s[2], s[3]]
+};
 
 pub async fn run(
     config: ServeConfig,
@@ -102,6 +100,7 @@ pub async fn run(
         api_token: config.api_token.clone(),
         allowed_hosts: Arc::new(config.allowed_hosts.clone()),
         downloads: Arc::new(tokio::sync::Semaphore::new(limits.max_downloads)),
+        live_pages: Arc::new(tokio::sync::Semaphore::new(limits.max_live_pages)),
     });
     let timeout = crate::hosting::seconds(config.shutdown_timeout_s);
     let listener = crate::http::listener::BoundedListener::new(

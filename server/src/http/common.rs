@@ -19,6 +19,8 @@ pub struct ApiState {
     pub allowed_hosts: Arc<Vec<String>>,
     /// Places for concurrent recording downloads (`Limits::max_downloads`).
     pub downloads: Arc<tokio::sync::Semaphore>,
+    /// Places for live pages (`Limits::max_live_pages`).
+    pub live_pages: Arc<tokio::sync::Semaphore>,
 }
 
 /// RFC 9457 problem details.

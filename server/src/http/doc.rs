@@ -9,7 +9,7 @@ use serde_json::{json, Value};
 use utoipa::OpenApi;
 
 use super::common::{ApiState, Problem};
-use super::{meta, recordings, replays, sims};
+use super::{meta, recordings, replays, sims, web};
 use crate::config::Limits;
 
 #[derive(OpenApi)]
@@ -34,7 +34,10 @@ use crate::config::Limits;
         replays::create_replay,
         replays::list_replays,
         replays::get_replay,
-        replays::delete_replay
+        replays::delete_replay,
+        replays::control_replay,
+        web::list_scenarios,
+        web::get_scenario
     ),
     components(schemas(
         Problem,
@@ -47,7 +50,10 @@ use crate::config::Limits;
         recordings::RecordingList,
         recordings::RecordingStarted,
         replays::ReplayRequest,
-        replays::ReplayView
+        replays::ReplayView,
+        replays::ReplayControl,
+        replays::ReplayAction,
+        web::ShippedScenario
     ))
 )]
 #[derive(Debug)]

@@ -4,6 +4,7 @@
 //!
 //! - [`common`]: state, problem details, bodies; [`guard`]: host, origin, token, size.
 //! - [`sims`], [`recordings`], [`replays`]: the resources; [`meta`]: health, metrics.
+//! - [`live`]: the WebSocket of live states; [`web`]: the page served at `/`.
 //! - [`doc`]: the OpenAPI document; [`listener`]: the bounded HTTP listener.
 //!
 //! Owns nothing but the mapping of HTTP onto registry operations: no simulation state, no
@@ -16,10 +17,12 @@ pub mod common;
 pub mod doc;
 pub mod guard;
 pub mod listener;
+pub mod live;
 pub mod meta;
 pub mod recordings;
 pub mod replays;
 pub mod sims;
+pub mod web;
 
 pub use common::{ApiState, Problem};
 pub use recordings::check_recording_name;
@@ -41,7 +44,14 @@ pub fn router(state: ApiState) -> Router {
         .route("/v1/recordings/{name}", get(recordings::get_recording))
         .route("/v1/replays", post(replays::create_replay).get(replays::list_replays))
         .route("/v1/replays/{id}", get(replays::get_replay).delete(replays::delete_replay))
+        .route("/v1/replays/{id}/control", post(replays::control_replay))
         .route("/v1/openapi.json", get(doc::openapi))
+        .route("/v1/live", get(live::live))
+        .route("/v1/scenarios", get(web::list_scenarios))
+        .route("/v1/scenarios/{name}", get(web::get_scenario))
+        .route("/", get(web::index))
+        .route("/web/app.js", get(web::app_js))
+        .route("/web/style.css", get(web::style_css))
         .route("/healthz", get(meta::healthz))
         .route("/metrics", get(meta::metrics))
         .fallback(meta::not_found)

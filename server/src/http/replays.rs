@@ -122,3 +122,91 @@ pub(super) async fn delete_replay(State(st): State<ApiState>, Path(id): Path<Str
         Err(e) => join_failed("replay", &e),
     }
 }
+
+/// What to do to a replay.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ReplayAction {
+    Pause,
+    Resume,
+    /// From the start of its window.
+    Reset,
+    /// To `time_s`.
+    Seek,
+    /// To `rate`.
+    Rate,
+}
+
+/// A change to a running replay, as its Zenoh `control` queryable takes it.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayControl {
+    pub action: ReplayAction,
+    /// Simulated time to seek to [s], for `seek`.
+    #[serde(default)]
+    pub time_s: Option<f64>,
+    /// Speed relative to the recording, for `rate` (0.001 to 10000).
+    #[serde(default)]
+    pub rate: Option<f64>,
+}
+
+/// How long the replay's control queryable may take to answer.
+const CONTROL_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// Pause, resume, seek, restart a replay or change its rate: the same request its Zenoh
+/// `control` queryable takes, for the web view and curl.
+#[utoipa::path(post, path = "/v1/replays/{id}/control", params(("id" = String, Path)), request_body = ReplayControl,
+    responses((status = 200, body = ReplayView), (status = 400, description = "not a control request"), (status = 422, description = "seek without time_s, rate without rate, or a value the replay refuses"), (status = 404, description = "no such replay"), (status = 503, description = "the replay did not answer in time")))]
+pub(super) async fn control_replay(State(st): State<ApiState>, Path(id): Path<String>, body: Body) -> Response {
+    use usm_proto::v1::{ControlAction, ControlReply, ControlRequest};
+    use usm_proto::Message as _;
+    let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
+        Ok(b) => b,
+        Err(r) => return r,
+    };
+    let req: ReplayControl = match json_object(&bytes) {
+        Ok(r) => r,
+        Err(e) => return Problem::new(StatusCode::BAD_REQUEST, format!("replay control: {e}")).into_response(),
+    };
+    if st.registry.replay_view(&id, |_| ()).is_none() {
+        return Problem::new(StatusCode::NOT_FOUND, format!("no replay {id:?}")).into_response();
+    }
+    let (action, field) = match req.action {
+        ReplayAction::Pause => (ControlAction::Pause, None),
+        ReplayAction::Resume => (ControlAction::Resume, None),
+        ReplayAction::Reset => (ControlAction::Reset, None),
+        ReplayAction::Seek => (ControlAction::Seek, Some(("time_s", req.time_s))),
+        ReplayAction::Rate => (ControlAction::SetRealTimeFactor, Some(("rate", req.rate))),
+    };
+    if let Some((name, None)) = field {
+        return Problem::new(StatusCode::UNPROCESSABLE_ENTITY, format!("{:?} needs {name}", req.action))
+            .field(name)
+            .into_response();
+    }
+    let request = ControlRequest {
+        action: action as i32,
+        seek_time_s: req.time_s.unwrap_or(0.0),
+        real_time_factor: req.rate.unwrap_or(0.0),
+        ..Default::default()
+    };
+    let session = &st.registry.session;
+    let reply = async {
+        let replies =
+            session.get(crate::keys::control(&id)).payload(request.encode_to_vec()).timeout(CONTROL_WAIT).await.ok()?;
+        let r = replies.recv_async().await.ok()?;
+        let sample = r.result().ok()?;
+        ControlReply::decode(&*sample.payload().to_bytes()).ok()
+    };
+    match tokio::time::timeout(CONTROL_WAIT + std::time::Duration::from_millis(500), reply).await {
+        Ok(Some(r)) if r.ok => match st.registry.replay_view(&id, replay_view) {
+            Some(v) => Json(v).into_response(),
+            None => Problem::new(StatusCode::NOT_FOUND, format!("replay {id} ended")).into_response(),
+        },
+        Ok(Some(r)) => Problem::new(StatusCode::UNPROCESSABLE_ENTITY, r.error)
+            .field(field.map_or("action", |(name, _)| name))
+            .into_response(),
+        _ => {
+            Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("replay {id} did not answer in time")).into_response()
+        }
+    }
+}

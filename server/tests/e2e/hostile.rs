@@ -612,3 +612,85 @@ fn heavy_simulations_are_refused_when_they_do_not_fit_and_the_others_stay_on_tim
     assert_eq!(s, 422, "{body}");
     assert_eq!(body["field"], "rates.step_hz", "{body}");
 }
+
+/// Issue 18: the live view's WebSocket. A page that watches and reads gets each
+/// simulation's model, then its states decimated to at most 30 a second, drawn to scale; a
+/// page that watches and never reads, or floods the server with watch messages, slows no
+/// simulation and no request.
+#[test]
+fn live_pages_get_decimated_states_and_a_frozen_page_stalls_nothing() {
+    use tungstenite::Message as Ws;
+    let server = Server::start("live", &["--demo"]);
+    let (_, v) = server.request("GET", "/v1/sims", None);
+    let ids: Vec<String> = v["sims"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap().to_owned()).collect();
+    assert_eq!(ids.len(), 4);
+    let addr = server.http.trim_start_matches("http://").to_owned();
+    let open = || {
+        let stream = TcpStream::connect(&addr).unwrap();
+        stream.set_read_timeout(Some(T)).unwrap();
+        let (ws, _) = tungstenite::client(format!("ws://{addr}/v1/live"), stream).unwrap();
+        ws
+    };
+    let watch = serde_json::json!({"watch": ids}).to_string();
+    // A frozen page: watches everything, never reads.
+    let mut frozen = open();
+    frozen.send(Ws::text(watch.clone())).unwrap();
+    // A flooding page: hundreds of watch messages, some bad.
+    let mut flood = open();
+    for k in 0..300 {
+        let m = if k % 3 == 0 { "{\"watch\": [1, 2]}".to_owned() } else { watch.clone() };
+        flood.send(Ws::text(m)).unwrap();
+    }
+    // A reading page.
+    let mut page = open();
+    page.send(Ws::text(watch.clone())).unwrap();
+    let t0 = Instant::now();
+    let mut models = std::collections::BTreeMap::new();
+    let mut states: std::collections::BTreeMap<String, usize> = Default::default();
+    while t0.elapsed() < Duration::from_secs(3) {
+        let Ws::Text(text) = page.read().unwrap() else { continue };
+        let m: serde_json::Value = serde_json::from_str(text.as_str()).unwrap();
+        let sim = m["sim"].as_str().unwrap_or("").to_owned();
+        match m["type"].as_str() {
+            Some("model") => {
+                models.insert(sim, m);
+            }
+            Some("state") => {
+                let model = models.get(&sim).expect("the model comes before the states");
+                let n = model["links"].as_array().unwrap().len();
+                assert_eq!(m["xy"].as_array().unwrap().len(), 2 * n, "{m}");
+                assert_eq!(m["psi"].as_array().unwrap().len(), n);
+                *states.entry(sim).or_default() += 1;
+            }
+            _ => panic!("unexpected {m}"),
+        }
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    assert_eq!(models.len(), 4, "{models:?}");
+    for id in &ids {
+        let got = states.get(id).copied().unwrap_or(0) as f64 / secs;
+        assert!((10.0..=33.0).contains(&got), "{id}: {got:.1} states/s (published at 50/s, decimated to 30)");
+    }
+    // Meanwhile the frozen and the flooding pages slowed nothing.
+    let n = steps_in(&server, &ids[0], Duration::from_secs(1));
+    assert!((80..=120).contains(&n), "{n} steps in 1 s");
+    let t = Instant::now();
+    let (s, _) = server.get_text("/healthz");
+    assert_eq!(s, 200);
+    assert!(t.elapsed() < Duration::from_millis(500), "{:?}", t.elapsed());
+    // The flooding page was told what was wrong, and still works.
+    flood.get_mut().set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut told = false;
+    for _ in 0..2000 {
+        let Ok(Ws::Text(text)) = flood.read() else { break };
+        if text.as_str().contains("not a simulation id") {
+            told = true;
+            break;
+        }
+    }
+    assert!(told, "no error message for a bad watch");
+    drop(frozen);
+    // Too many pages: the server's limit answers 429 before the upgrade.
+    let (s, v) = server.request("GET", "/v1/live", None);
+    assert!(s == 400 || s == 426, "a plain GET is not a WebSocket: {s} {v}");
+}

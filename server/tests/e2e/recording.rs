@@ -902,3 +902,39 @@ fn a_hosted_simulation_finishes_at_its_duration_with_its_recording_closed() {
     assert!(eventually(T, || server.sim(&on)["step"].as_u64().unwrap() > 300));
     assert_eq!(server.sim(&on)["status"], "running");
 }
+
+/// Issue 18: the live view seeks a replay and changes its rate over REST, the same request
+/// its Zenoh `control` queryable takes.
+#[test]
+fn a_replay_is_paused_sought_and_sped_up_over_rest() {
+    let dir = scratch("replayctl");
+    record_paper_case(&dir.join("run.mcap"), "20");
+    let server = Server::start("rctl", &["--record-dir", dir.to_str().unwrap()]);
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "run.mcap"}"#));
+    assert_eq!(s, 201, "{v}");
+    let id = v["id"].as_str().unwrap().to_owned();
+    let path = format!("/v1/replays/{id}/control");
+    let (s, v) = server.request("POST", &path, Some(r#"{"action": "pause"}"#));
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = server.request("POST", &path, Some(r#"{"action": "seek", "time_s": 15}"#));
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = server.request("POST", &path, Some(r#"{"action": "rate", "rate": 4}"#));
+    assert_eq!(s, 200, "{v}");
+    let (s, v) = server.request("POST", &path, Some(r#"{"action": "resume"}"#));
+    assert_eq!(s, 200, "{v}");
+    let position = || server.request("GET", &format!("/v1/replays/{id}"), None).1["position_s"].as_f64().unwrap();
+    assert!(eventually(T, || position() >= 15.0), "{}", position());
+    // At 4x the last 5 s take about 1.25 s.
+    assert!(eventually(Duration::from_secs(5), || server.request("GET", &format!("/v1/replays/{id}"), None).1
+        ["finished"]
+        == true));
+    // Bad requests say why.
+    let (s, v) = server.request("POST", &path, Some(r#"{"action": "seek"}"#));
+    assert_eq!((s, v["field"].as_str()), (422, Some("time_s")), "{v}");
+    let (s, v) = server.request("POST", &path, Some(r#"{"action": "rate", "rate": 1e-300}"#));
+    assert_eq!(s, 422, "{v}");
+    let (s, v) = server.request("POST", &path, Some(r#"{"action": "jump"}"#));
+    assert_eq!(s, 400, "{v}");
+    let (s, _) = server.request("POST", "/v1/replays/nope.replay1/control", Some(r#"{"action": "pause"}"#));
+    assert_eq!(s, 404);
+}
