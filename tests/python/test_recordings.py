@@ -59,8 +59,13 @@ def test_after_kill_9_the_non_seeking_reader_gets_all_but_the_last_second(tmp_pa
         assert summary is not None and summary.statistics.message_count > 100
         names = {s.name for s in summary.schemas.values()}
         assert {"usm.v1.State", "usm.v1.Event", "foxglove.SceneUpdate", "foxglove.FrameTransforms"} <= names
+        # The robot: each of its 16 links an entity with its box, in its own frame (declared
+        # once a second), moved by the transforms of every state.
         scene = next(p for _, c, _, p in reader.iter_decoded_messages() if c.topic.endswith("/foxglove/scene"))
-        assert len(scene.entities[0].cubes) == 16
+        links = [e for e in scene.entities if e.id.startswith("link_")]
+        assert len(links) == 16 and all(len(e.cubes) == 1 and e.frame_id == e.id for e in links)
+        tf = next(p for _, c, _, p in reader.iter_decoded_messages() if c.topic.endswith("/foxglove/tf"))
+        assert {t.child_frame_id for t in tf.transforms} == {e.frame_id for e in links}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         assert json.loads(meta["usm.scenario"]["json"])["name"] == "paper-case-1"
         assert meta["usm.session"]["format"] == "usm-recording/1"

@@ -2,9 +2,10 @@
 //!
 //! One file per simulation session. Channels: one per Zenoh key of the simulation (state,
 //! each command key, events) with protobuf encoding and the `usm.v1` FileDescriptorSet as
-//! schema, plus Foxglove's `foxglove.SceneUpdate` (a box per link, an arrow per effector
-//! force) and `foxglove.FrameTransforms` (world -> each link), so that Foxglove shows the
-//! robot with no set-up. Log time = simulation time of the step; publish time = wall time.
+//! schema, plus Foxglove's `foxglove.SceneUpdate` (a box per link in the link's frame,
+//! declared once a second of simulated time; an arrow per effector force with every state)
+//! and `foxglove.FrameTransforms` (world -> each link, every state), so that Foxglove shows
+//! the robot with no set-up. Log time = simulation time of the step; publish time = wall time.
 //! Metadata records carry the scenario and the server version.
 //!
 //! Commands are recorded as they were applied: with the simulation time of the step they
@@ -52,6 +53,8 @@ pub const SESSION_METADATA: &str = "usm.session";
 pub const QUEUE_BYTES: usize = 256 << 20;
 /// Longest time a recorded message waits in memory before it is in the file.
 pub const FLUSH_INTERVAL: Duration = Duration::from_millis(250);
+/// How often the links' scene entities are declared again [ns of simulated time].
+const SCENE_REDECLARE_NS: u64 = 1_000_000_000;
 /// Uncompressed chunk size at which a chunk is closed early.
 const CHUNK_BYTES: u64 = 1 << 20;
 
@@ -109,6 +112,8 @@ pub struct SessionFile {
     unflushed: bool,
     /// Losses already written into the file as an event.
     loss_written: u64,
+    /// Log time at which the links' entities were last declared (see [`SCENE_REDECLARE_NS`]).
+    links_declared_ns: Option<u64>,
     sim_id: String,
     /// Message bytes written (uncompressed), for the size limit.
     bytes: u64,
@@ -183,6 +188,7 @@ impl SessionFile {
             last_flush: Instant::now(),
             unflushed: false,
             loss_written: 0,
+            links_declared_ns: None,
             sim_id: info.sim_id.clone(),
             bytes: 0,
             first_log_ns: None,
@@ -261,6 +267,10 @@ impl SessionFile {
         Ok(())
     }
 
+    /// The robot for Foxglove: each link an entity in its own frame, declared once (and again
+    /// every [`SCENE_REDECLARE_NS`] of simulated time, so that a player that seeks finds it
+    /// soon), then per state only the frames' transforms (world -> each link) and the effector
+    /// forces as arrows. The links' boxes need not be rewritten with every state.
     fn write_scene(&mut self, s: &v1::State, log_ns: u64, publish_ns: u64) -> Result<(), RecordError> {
         use foxglove::messages as fg;
         let n = self.model.link_count();
@@ -276,29 +286,32 @@ impl SessionFile {
         );
         let yaw = |a: f64| fg::Quaternion { x: 0.0, y: 0.0, z: (a / 2.0).sin(), w: (a / 2.0).cos() };
         let point = |x: f64, y: f64| fg::Vector3 { x, y, z: 0.0 };
-        let mut cubes = Vec::with_capacity(n);
-        let mut transforms = Vec::with_capacity(n);
-        for i in 0..n {
-            let [x, y] = self.frames.position_m[i];
-            let l = self.model.links[i].half_length_m;
-            // Links are drawn as boxes 2 l long and l / 2 wide; the head (last link) in orange.
-            let color = if i + 1 == n {
-                fg::Color { r: 1.0, g: 0.55, b: 0.1, a: 1.0 }
-            } else {
-                fg::Color { r: 0.2, g: 0.5, b: 0.9, a: 1.0 }
-            };
-            cubes.push(fg::CubePrimitive {
-                pose: Some(fg::Pose { position: Some(point(x, y)), orientation: Some(yaw(s.psi[i])) }),
-                size: Some(fg::Vector3 { x: 2.0 * l, y: 0.5 * l, z: 0.5 * l }),
-                color: Some(color),
-            });
-            transforms.push(fg::FrameTransform {
-                timestamp: Some(stamp),
-                parent_frame_id: "world".into(),
-                child_frame_id: format!("link_{}", i + 1),
-                translation: Some(point(x, y)),
-                rotation: Some(yaw(s.psi[i])),
-            });
+        let link_frame = |i: usize| format!("link_{}", i + 1);
+        let mut entities = Vec::new();
+        let due = self.links_declared_ns.is_none_or(|t| log_ns < t || log_ns - t >= SCENE_REDECLARE_NS);
+        if due {
+            self.links_declared_ns = Some(log_ns);
+            for i in 0..n {
+                let l = self.model.links[i].half_length_m;
+                // Links are drawn as boxes 2 l long and l / 2 wide; the head (last link) in orange.
+                let color = if i + 1 == n {
+                    fg::Color { r: 1.0, g: 0.55, b: 0.1, a: 1.0 }
+                } else {
+                    fg::Color { r: 0.2, g: 0.5, b: 0.9, a: 1.0 }
+                };
+                entities.push(fg::SceneEntity {
+                    timestamp: Some(stamp),
+                    frame_id: link_frame(i),
+                    id: link_frame(i),
+                    frame_locked: true,
+                    cubes: vec![fg::CubePrimitive {
+                        pose: Some(fg::Pose { position: Some(point(0.0, 0.0)), orientation: Some(yaw(0.0)) }),
+                        size: Some(fg::Vector3 { x: 2.0 * l, y: 0.5 * l, z: 0.5 * l }),
+                        color: Some(color),
+                    }],
+                    ..Default::default()
+                });
+            }
         }
         // Effector forces as arrows from the link centre, 0.1 m per newton.
         let mut arrows = Vec::new();
@@ -318,19 +331,33 @@ impl SessionFile {
                 color: Some(fg::Color { r: 0.9, g: 0.1, b: 0.1, a: 1.0 }),
             });
         }
-        let scene = fg::SceneUpdate {
-            deletions: Vec::new(),
-            entities: vec![fg::SceneEntity {
+        if !self.model.effectors.is_empty() {
+            // Replaced with every state (an empty list clears the arrows of zero forces).
+            entities.push(fg::SceneEntity {
                 timestamp: Some(stamp),
                 frame_id: "world".into(),
-                id: "usm".into(),
-                cubes,
+                id: "forces".into(),
                 arrows,
                 ..Default::default()
-            }],
-        };
-        // Both are prost messages: encoding cannot fail.
-        self.put(self.scene, log_ns, publish_ns, &scene.encode_to_vec())?;
+            });
+        }
+        if !entities.is_empty() {
+            let scene = fg::SceneUpdate { deletions: Vec::new(), entities };
+            // Both are prost messages: encoding cannot fail.
+            self.put(self.scene, log_ns, publish_ns, &scene.encode_to_vec())?;
+        }
+        let transforms = (0..n)
+            .map(|i| {
+                let [x, y] = self.frames.position_m[i];
+                fg::FrameTransform {
+                    timestamp: Some(stamp),
+                    parent_frame_id: "world".into(),
+                    child_frame_id: link_frame(i),
+                    translation: Some(point(x, y)),
+                    rotation: Some(yaw(s.psi[i])),
+                }
+            })
+            .collect();
         let tf = fg::FrameTransforms { transforms };
         self.put(self.tf, log_ns, publish_ns, &tf.encode_to_vec())
     }
