@@ -9,7 +9,7 @@
 use std::time::{Duration, Instant};
 
 use usm_core::control::JointDrive;
-use usm_core::scenario::{ClockMode, RunMode};
+use usm_proto::vocab::{ClockMode, RunMode};
 use usm_core::{Scenario, Simulation};
 use usm_proto::v1;
 
@@ -37,14 +37,19 @@ impl RemoteStack {
     pub fn from_info(info: &v1::SimInfo) -> Result<Self, ClientError> {
         let scenario = Scenario::from_json(&info.scenario_json)
             .map_err(|e| ClientError::Usage(format!("simulation {}: its scenario does not parse: {e}", info.sim_id)))?;
-        let mode = scenario.mode.unwrap_or_default();
+        // The server says how it hosts the simulation (the scenario's own fields may be
+        // absent, meaning the defaults).
+        let choice = |field: &str, name: &str| {
+            ClientError::Usage(format!("simulation {}: unknown {field} {name:?} in its info", info.sim_id))
+        };
+        let mode = RunMode::from_name(&info.mode).ok_or_else(|| choice("mode", &info.mode))?;
         if mode == RunMode::Server {
             return Err(ClientError::Usage(format!(
                 "simulation {} runs in server mode (its stack runs server-side); create it with \"mode\": \"direct\" or \"wrench\"",
                 info.sim_id
             )));
         }
-        let clock = scenario.clock.unwrap_or_default();
+        let clock = ClockMode::from_name(&info.clock).ok_or_else(|| choice("clock", &info.clock))?;
         let sim = Simulation::new(&scenario).map_err(|e| ClientError::Usage(e.to_string()))?;
         Ok(Self { sim, mode, clock })
     }

@@ -136,16 +136,6 @@ pub enum Source {
     Direct,
 }
 
-impl From<crate::scenario::RunMode> for Source {
-    fn from(m: crate::scenario::RunMode) -> Self {
-        match m {
-            crate::scenario::RunMode::Server => Self::Scenario,
-            crate::scenario::RunMode::Wrench => Self::Wrench,
-            crate::scenario::RunMode::Direct => Self::Direct,
-        }
-    }
-}
-
 impl Controller {
     /// The stack of a scenario when `source` closes the loop: a client's wrench or actuation
     /// takes the place of the scenario's CM law and allocation (and, for direct, of its

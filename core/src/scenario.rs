@@ -42,96 +42,20 @@ pub struct Scenario {
     #[serde(default = "default_duration")]
     #[cfg_attr(feature = "schema", schema(exclusive_minimum = 0.0, maximum = 3.2e8))]
     pub duration: f64,
-    /// Who computes the commands when hosted by `usmd serve` (default `server`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub mode: Option<RunMode>,
-    /// How a hosted simulation advances (default `realtime`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub clock: Option<ClockMode>,
-    /// Target real-time factor of the `realtime` clock (default 1).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[cfg_attr(feature = "schema", schema(minimum = 0.001, maximum = 10000.0))]
-    pub real_time_factor: Option<f64>,
-    /// Seconds without a client command after which `wrench` and `direct` simulations
-    /// hold safe commands (default 0.5).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    #[cfg_attr(feature = "schema", schema(minimum = 0.001, maximum = 86400.0))]
-    pub watchdog_timeout: Option<f64>,
-    /// Record the hosted session to MCAP from its creation (default false); the server
-    /// chooses the file (its record directory, named by simulation id and UTC time).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub record: Option<bool>,
-    /// What a hosted simulation does when it reaches `duration` (default `finish`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub at_duration: Option<AtDuration>,
+    /// The fields of the file that belong to its host (`usmd serve`: [`HOST_FIELDS`]), as
+    /// they were written: the core keeps them without reading them, so that one file serves
+    /// both the core and the server, and writes them back in [`Scenario::to_json`].
+    #[serde(skip)]
+    pub host_fields: serde_json::Map<String, serde_json::Value>,
 }
 
-/// What a hosted simulation does at the end of its scenario's `duration`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
-#[serde(rename_all = "snake_case")]
-pub enum AtDuration {
-    /// Stop stepping with status `finished` (an event says so, a recording is closed); a
-    /// reset runs it again. What `usmd run` does with the same file.
-    #[default]
-    Finish,
-    /// Pause there (resume runs on past the duration).
-    Pause,
-    /// Run on until stopped.
-    Continue,
-}
+/// The top-level fields of the scenario format that say how a server hosts the scenario
+/// (`docs/scenario.md`), not what it is. Their types, ranges and defaults belong to the host
+/// (usm-server's `hosting::spec`); the core accepts them in a file and passes them on.
+pub const HOST_FIELDS: [&str; 6] = ["mode", "clock", "real_time_factor", "watchdog_timeout", "record", "at_duration"];
 
-/// Who computes a hosted simulation's commands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
-#[serde(rename_all = "snake_case")]
-pub enum RunMode {
-    /// The whole stack of `control` runs server-side.
-    #[default]
-    Server,
-    /// A client sends tau_CM; the server allocates and runs the joint law.
-    Wrench,
-    /// A client sends effector forces and joint setpoints or torques.
-    Direct,
-}
-
-/// How a hosted simulation advances.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[cfg_attr(feature = "schema", derive(utoipa::ToSchema))]
-#[serde(rename_all = "snake_case")]
-pub enum ClockMode {
-    /// Paced against the wall clock at `real_time_factor`.
-    #[default]
-    Realtime,
-    /// As fast as the machine allows.
-    Fast,
-    /// One step per command received or per step request.
-    Lockstep,
-}
-
-/// The most a real-time factor (or a replay rate) may be.
-pub const MAX_REAL_TIME_FACTOR: f64 = 10_000.0;
-/// The least a real-time factor (or a replay rate) may be: at 1 Hz one step per 1000 s of
-/// wall time. Below it the period of a step is no longer a time a scheduler can wait for
-/// (1e-300 overflows every clock type).
-pub const MIN_REAL_TIME_FACTOR: f64 = 1e-3;
-/// The shortest and longest watchdog timeout of a hosted simulation [s].
-pub const MIN_WATCHDOG_TIMEOUT_S: f64 = 1e-3;
-pub const MAX_WATCHDOG_TIMEOUT_S: f64 = 86_400.0;
 /// The longest simulated duration a scenario may ask for [s] (ten years).
 pub const MAX_DURATION_S: f64 = 3.2e8;
-
-/// Check a real-time factor or a replay rate (also used when it is changed at run time, over
-/// REST, Zenoh or for a replay): finite, within
-/// [`MIN_REAL_TIME_FACTOR`]..=[`MAX_REAL_TIME_FACTOR`].
-pub fn check_real_time_factor(field: &str, rtf: f64) -> Result<(), ScenarioError> {
-    in_range(field, rtf, MIN_REAL_TIME_FACTOR, MAX_REAL_TIME_FACTOR)
-}
-
-/// Check a watchdog timeout [s]: within [`MIN_WATCHDOG_TIMEOUT_S`]..=[`MAX_WATCHDOG_TIMEOUT_S`].
-pub fn check_watchdog_timeout(field: &str, seconds: f64) -> Result<(), ScenarioError> {
-    in_range(field, seconds, MIN_WATCHDOG_TIMEOUT_S, MAX_WATCHDOG_TIMEOUT_S)
-}
 
 /// A finite number within `min..=max`; the error names the field and the range.
 pub fn in_range(field: &str, x: f64, min: f64, max: f64) -> Result<(), ScenarioError> {
@@ -467,26 +391,49 @@ impl ScenarioError {
 impl Scenario {
     /// Parse and validate a scenario from JSON text.
     pub fn from_json(text: &str) -> Result<Self, ScenarioError> {
-        if let Ok(value) = serde_json::from_str::<serde_json::Value>(text) {
-            objects_only(&value)?;
-        }
-        let de = &mut serde_json::Deserializer::from_str(text);
-        let scenario: Scenario = serde_path_to_error::deserialize(de).map_err(|err| {
+        let parse_error = |err: serde_path_to_error::Error<serde_json::Error>| {
             let path = err.path().to_string();
             let inner = err.into_inner();
-            // serde_json appends " at line L column C"; the path already locates it,
-            // but the position helps with syntax errors, so keep it there.
+            // serde_json appends " at line L column C" to a syntax error; the path locates
+            // the rest.
             let field = if path == "." || path == "?" { "(document)".to_owned() } else { path };
             ScenarioError::Parse { field, reason: inner.to_string() }
-        })?;
+        };
+        let scenario: Scenario = match serde_json::from_str::<serde_json::Value>(text) {
+            Ok(mut value) => {
+                objects_only(&value)?;
+                let mut host_fields = serde_json::Map::new();
+                if let serde_json::Value::Object(fields) = &mut value {
+                    for key in HOST_FIELDS {
+                        if let Some(v) = fields.remove(key) {
+                            host_fields.insert(key.to_owned(), v);
+                        }
+                    }
+                }
+                let mut scenario: Scenario = serde_path_to_error::deserialize(value).map_err(parse_error)?;
+                scenario.host_fields = host_fields;
+                scenario
+            }
+            // Not JSON: the text's own parser says where.
+            Err(_) => {
+                serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(text)).map_err(parse_error)?
+            }
+        };
         scenario.validate()?;
         Ok(scenario)
     }
 
-    /// Serialize back to pretty JSON (for metadata and `info` queries).
+    /// Serialize back to pretty JSON (for metadata and `info` queries), the host's fields
+    /// included.
     pub fn to_json(&self) -> String {
+        let mut value = serde_json::to_value(self).unwrap_or_default();
+        if let serde_json::Value::Object(fields) = &mut value {
+            for (k, v) in &self.host_fields {
+                fields.insert(k.clone(), v.clone());
+            }
+        }
         // Serialization of plain data with string keys cannot fail.
-        serde_json::to_string_pretty(self).unwrap_or_default()
+        serde_json::to_string_pretty(&value).unwrap_or_default()
     }
 
     /// Steps of `duration` at the scenario's step rate (rounded; at least 1).
@@ -560,18 +507,6 @@ impl Scenario {
             return Err(ScenarioError::invalid(
                 "duration",
                 format!("{} s exceeds the limit of {MAX_DURATION_S} s", self.duration),
-            ));
-        }
-        if let Some(rtf) = self.real_time_factor {
-            check_real_time_factor("real_time_factor", rtf)?;
-        }
-        if let Some(w) = self.watchdog_timeout {
-            check_watchdog_timeout("watchdog_timeout", w)?;
-        }
-        if self.mode == Some(RunMode::Wrench) && r < 3 {
-            return Err(ScenarioError::invalid(
-                "mode",
-                format!("wrench mode allocates tau_CM to the effectors: {r} effectors, at least 3 are needed"),
             ));
         }
         if self.duration * f64::from(rates.step_hz) > 1e12 {

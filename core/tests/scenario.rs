@@ -111,19 +111,16 @@ fn unknown_fields_and_wrong_types_are_rejected_with_their_path() {
     let e = err_of(&v);
     assert!(e.reason().contains("unknown field `recording_path`"), "{e}");
 
-    // The hosting fields are known, and checked.
+    // The host's fields are known to the format, kept as written and written back; their
+    // meaning and checks are the host's (usm-server's hosting::spec).
     let mut v = case1();
     v["mode"] = json!("sideways");
-    let e = err_of(&v);
-    assert_eq!(e.field(), "mode", "{e}");
-    let mut v = case1();
-    v["real_time_factor"] = json!(0.0);
-    assert_eq!(err_of(&v).field(), "real_time_factor");
-    let mut v = case1();
-    v["effectors"] = json!([{"link": 1, "angle": 0.0}]);
-    v["control"] = json!({});
-    v["mode"] = json!("wrench");
-    assert_eq!(err_of(&v).field(), "mode");
+    v["real_time_factor"] = json!(2.5);
+    let s = Scenario::from_json(&v.to_string()).unwrap();
+    assert_eq!(s.host_fields.get("mode"), Some(&json!("sideways")));
+    let back: serde_json::Value = serde_json::from_str(&s.to_json()).unwrap();
+    assert_eq!((&back["mode"], &back["real_time_factor"]), (&json!("sideways"), &json!(2.5)));
+    assert_eq!(Scenario::from_json(&s.to_json()).unwrap(), s);
 
     let mut v = case1();
     v["links"]["count"] = json!("sixteen");
@@ -201,35 +198,13 @@ fn per_link_form_and_overrides() {
     assert_eq!(again, s);
 }
 
-/// Issue 16: every hosting number has one range, and its ends are accepted.
+/// Issue 16: the duration has one range (the hosting numbers' are in usm-server's
+/// `hosting::spec`).
 #[test]
-fn hosting_numbers_have_one_range_with_accepted_ends() {
-    use usm_core::scenario::{
-        MAX_REAL_TIME_FACTOR, MAX_WATCHDOG_TIMEOUT_S, MIN_REAL_TIME_FACTOR, MIN_WATCHDOG_TIMEOUT_S,
-    };
-    for (field, bad) in [
-        ("real_time_factor", 1e-300),
-        ("real_time_factor", 0.0),
-        ("real_time_factor", 1e5),
-        ("watchdog_timeout", 1e20),
-        ("watchdog_timeout", 1e-300),
-        ("duration", 1e308),
-    ] {
-        let mut v = case1();
-        v[field] = json!(bad);
-        let e = err_of(&v);
-        assert_eq!(e.field(), field, "{e}");
-    }
-    for (field, ok) in [
-        ("real_time_factor", MIN_REAL_TIME_FACTOR),
-        ("real_time_factor", MAX_REAL_TIME_FACTOR),
-        ("watchdog_timeout", MIN_WATCHDOG_TIMEOUT_S),
-        ("watchdog_timeout", MAX_WATCHDOG_TIMEOUT_S),
-    ] {
-        let mut v = case1();
-        v[field] = json!(ok);
-        Scenario::from_json(&v.to_string()).unwrap_or_else(|e| panic!("{field}={ok}: {e}"));
-    }
+fn the_duration_has_one_range() {
+    let mut v = case1();
+    v["duration"] = json!(1e308);
+    assert_eq!(err_of(&v).field(), "duration");
     let e = usm_core::scenario::in_range("rate", f64::NAN, 0.0, 1.0).unwrap_err();
     assert_eq!(e.field(), "rate");
 }

@@ -1,5 +1,6 @@
 //! The product's vocabulary, defined once: the channels of a simulation (Zenoh keys and
-//! MCAP topics), its command kinds, the names of its statuses and of the control actions.
+//! MCAP topics), its command kinds, the names of its statuses, of the control actions and of
+//! the hosting choices (run mode, clock, what happens at the end of `duration`).
 //! The server, the Rust client, the REST key lists and the recordings use these; the Python
 //! client's `usm_client/vocab.py` is generated from them ([`python_module`]) and a test
 //! fails when the checked-in file differs, so that a new command cannot be added in one
@@ -111,6 +112,82 @@ impl Topic {
             Self::Actuation => 4,
             Self::Events => 5,
         }
+    }
+}
+
+/// Names of a closed set of choices, spelled as scenario files, REST and the CLI spell them.
+macro_rules! names {
+    ($(#[$doc:meta])* $ty:ident {
+        $(#[$d0:meta])* $v0:ident => $n0:literal,
+        $($(#[$vdoc:meta])* $v:ident => $name:literal),+ $(,)?
+    }) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+        pub enum $ty {
+            $(#[$d0])*
+            #[default]
+            $v0,
+            $($(#[$vdoc])* $v),+
+        }
+
+        impl $ty {
+            pub const ALL: &'static [Self] = &[Self::$v0, $(Self::$v),+];
+
+            pub fn name(self) -> &'static str {
+                match self {
+                    Self::$v0 => $n0,
+                    $(Self::$v => $name),+
+                }
+            }
+
+            pub fn from_name(s: &str) -> Option<Self> {
+                Self::ALL.iter().copied().find(|x| x.name() == s)
+            }
+
+            /// The names, comma-separated (for error messages).
+            pub fn names() -> String {
+                Self::ALL.iter().map(|x| x.name()).collect::<Vec<_>>().join(", ")
+            }
+        }
+    };
+}
+
+names! {
+    /// Who computes a hosted simulation's commands (scenario field `mode`; the first is the
+    /// default).
+    RunMode {
+        /// The whole stack of `control` runs server-side.
+        Server => "server",
+        /// A client sends tau_CM; the server allocates and runs the joint law.
+        Wrench => "wrench",
+        /// A client sends effector forces and joint setpoints or torques.
+        Direct => "direct",
+    }
+}
+
+names! {
+    /// How a hosted simulation advances (scenario field `clock`).
+    ClockMode {
+        /// Paced against the wall clock at `real_time_factor`.
+        Realtime => "realtime",
+        /// As fast as the machine allows.
+        Fast => "fast",
+        /// One step per command received or per step request.
+        Lockstep => "lockstep",
+    }
+}
+
+names! {
+    /// What a hosted simulation does at the end of its scenario's `duration` (scenario field
+    /// `at_duration`).
+    AtDuration {
+        /// Stop stepping with status `finished` (an event says so, a recording is closed); a
+        /// reset runs it again. What `usmd run` does with the same file.
+        Finish => "finish",
+        /// Pause there (resume runs on past the duration).
+        Pause => "pause",
+        /// Run on until stopped.
+        Continue => "continue",
     }
 }
 
@@ -232,7 +309,11 @@ pub fn python_module() -> String {
     for a in CONTROL_ACTIONS {
         let _ = writeln!(s, "    {}: {:?},", a as i32, control_action_name(a));
     }
-    s.push_str("}\n");
+    s.push_str("}\n\n# Hosting choices of a scenario (the first of each is the default).\n");
+    let list = |names: Vec<&str>| format!("({})", names.iter().map(|n| format!("{n:?}")).collect::<Vec<_>>().join(", "));
+    let _ = writeln!(s, "MODES = {}", list(RunMode::ALL.iter().map(|m| m.name()).collect()));
+    let _ = writeln!(s, "CLOCKS = {}", list(ClockMode::ALL.iter().map(|m| m.name()).collect()));
+    let _ = writeln!(s, "AT_DURATION = {}", list(AtDuration::ALL.iter().map(|m| m.name()).collect()));
     s
 }
 
@@ -257,6 +338,16 @@ mod tests {
             assert_eq!(status_name_of(st as i32), status_name(st));
         }
         assert_eq!(status_name_of(99), "unknown");
+        for m in RunMode::ALL {
+            assert_eq!(RunMode::from_name(m.name()), Some(*m));
+        }
+        for c in ClockMode::ALL {
+            assert_eq!(ClockMode::from_name(c.name()), Some(*c));
+        }
+        for a in AtDuration::ALL {
+            assert_eq!(AtDuration::from_name(a.name()), Some(*a));
+        }
+        assert_eq!((RunMode::default(), ClockMode::default(), AtDuration::default()), (RunMode::Server, ClockMode::Realtime, AtDuration::Finish));
     }
 
     /// The Python client's copy of the vocabulary is this module's, byte for byte.

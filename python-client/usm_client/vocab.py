@@ -53,3 +53,8 @@ CONTROL_ACTIONS = {
     5: "real_time_factor",
     6: "seek",
 }
+
+# Hosting choices of a scenario (the first of each is the default).
+MODES = ("server", "wrench", "direct")
+CLOCKS = ("realtime", "fast", "lockstep")
+AT_DURATION = ("finish", "pause", "continue")

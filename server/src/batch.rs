@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use usm_core::{Scenario, Simulation, StepError};
 
-use crate::hosting::{Hosted, Status};
+use crate::hosting::{HostingSpec, Hosted, Status};
 
 /// Per-run figures printed after a batch run.
 #[derive(Debug, Clone, PartialEq)]
@@ -144,13 +144,9 @@ pub fn run(
     progress: bool,
     record: Option<&std::path::Path>,
 ) -> Result<Summary, RunError> {
-    let mut hosted_scenario = scenario.clone();
-    hosted_scenario.mode = Some(usm_core::scenario::RunMode::Server);
-    hosted_scenario.clock = Some(usm_core::scenario::ClockMode::Fast);
-    hosted_scenario.record = None;
-    // The run's length is its own (`--duration`), not the scenario's.
-    hosted_scenario.at_duration = Some(usm_core::scenario::AtDuration::Continue);
-    let mut host = Hosted::new(BATCH_SIM_ID.to_owned(), hosted_scenario)?;
+    // The run's length is its own (`--duration`), and the file's hosting fields are not for
+    // a batch run: it hosts every scenario the same way.
+    let mut host = Hosted::new(BATCH_SIM_ID.to_owned(), scenario.clone(), HostingSpec::batch())?;
     let recorder = match record {
         Some(path) => {
             let info = crate::recording::SessionInfo {

@@ -54,7 +54,8 @@ impl ReplayOptions {
     /// The accepted ranges, with the REST request's field names: `rate` as a real-time factor,
     /// `start` and `end` times >= 0 within the longest duration, `end` after `start`.
     pub fn validate(&self) -> Result<(), usm_core::ScenarioError> {
-        use usm_core::scenario::{check_real_time_factor, in_range};
+        use crate::hosting::spec::check_real_time_factor;
+        use usm_core::scenario::in_range;
         check_real_time_factor("rate", self.rate)?;
         if let Some(a) = self.start_s {
             in_range("start", a, 0.0, MAX_WINDOW_S)?;
@@ -452,7 +453,7 @@ fn control(s: &Shared, payload: &[u8]) -> Result<(), String> {
         Ok(ControlAction::Reset) => c.restart = true,
         Ok(ControlAction::SetRealTimeFactor) => {
             let r = req.real_time_factor;
-            usm_core::scenario::check_real_time_factor("real_time_factor", r).map_err(|e| e.to_string())?;
+            crate::hosting::spec::check_real_time_factor("real_time_factor", r).map_err(|e| e.to_string())?;
             c.rate = r;
         }
         Ok(ControlAction::Step) => return Err("a replay cannot be stepped; pause, seek or resume it".into()),

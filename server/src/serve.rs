@@ -11,6 +11,7 @@ use anyhow::Context;
 
 use crate::config::{PacingChoice, ServeConfig};
 use crate::http::{router, ApiState};
+use crate::hosting::{AtDuration, HostingSpec};
 use crate::registry::Registry;
 use crate::scheduler::{Pacing, Scheduler};
 
@@ -83,9 +84,9 @@ pub async fn run(
             let reg = registry.clone();
             // A demo runs until stopped, past the paper's 60 s.
             let demo = move || {
-                let mut scenario = usm_core::Scenario::from_json(json)?;
-                scenario.at_duration = Some(usm_core::scenario::AtDuration::Continue);
-                reg.create_from(scenario)
+                let scenario = usm_core::Scenario::from_json(json)?;
+                let spec = HostingSpec { at_duration: AtDuration::Continue, ..HostingSpec::of(&scenario)? };
+                reg.create_from(scenario, spec)
             };
             match tokio::task::spawn_blocking(demo).await {
                 Ok(Ok(e)) => tracing::info!(sim = %e.id, "demo {name}"),

@@ -9,7 +9,6 @@
 use std::time::{Duration, Instant};
 
 use usm_core::control::{Actuation, Controller, EffectorSource, JointSource, Source};
-use usm_core::scenario::{AtDuration, ClockMode, RunMode};
 use usm_core::{Scenario, Simulation, State};
 use usm_proto::v1::{self, EventKind, SimStatus};
 use usm_proto::{check_values, decode, CommandError, Message};
@@ -24,15 +23,15 @@ pub use self::sink::{CloseError, RecordSink};
 pub mod clock;
 pub mod rtf;
 pub mod sink;
+pub mod spec;
+
+pub use self::spec::{AtDuration, ClockMode, HostingSpec, RunMode};
 
 /// Steps per measurement window of a simulation's step cost.
 pub const COST_WINDOW: usize = 32;
 
 /// The largest command payload accepted [bytes]: a 4096-link robot's command is under 80 KB.
 pub const MAX_COMMAND_BYTES: usize = 1 << 20;
-
-/// Default watchdog timeout of `wrench` and `direct` simulations [s].
-pub const DEFAULT_WATCHDOG_S: f64 = 0.5;
 
 /// A client's joint command.
 #[derive(Debug, Clone, PartialEq)]
@@ -168,19 +167,20 @@ pub fn seconds(s: f64) -> Duration {
 }
 
 impl Hosted {
-    /// Host a validated scenario on the process's clocks.
-    pub fn new(id: String, scenario: Scenario) -> Result<Self, usm_core::ScenarioError> {
-        Self::with_clock(id, scenario, std::sync::Arc::new(SystemClock))
+    /// Host a validated scenario as `spec` says, on the process's clocks.
+    pub fn new(id: String, scenario: Scenario, spec: HostingSpec) -> Result<Self, usm_core::ScenarioError> {
+        Self::with_clock(id, scenario, spec, std::sync::Arc::new(SystemClock))
     }
 
-    /// Host a validated scenario on the given clocks.
+    /// Host a validated scenario as `spec` says, on the given clocks.
     pub fn with_clock(
         id: String,
         scenario: Scenario,
+        spec: HostingSpec,
         clock_source: std::sync::Arc<dyn Clock>,
     ) -> Result<Self, usm_core::ScenarioError> {
-        let mode = scenario.mode.unwrap_or_default();
-        let sim = Simulation::with_source(&scenario, Source::from(mode))?;
+        let mode = spec.mode;
+        let sim = Simulation::with_source(&scenario, source_of(mode))?;
         let n = sim.model().link_count();
         let initial = sim.state().clone();
         let applied = sim.control().actuation.clone();
@@ -188,14 +188,15 @@ impl Hosted {
         Ok(Self {
             id,
             mode,
-            clock: scenario.clock.unwrap_or_default(),
-            real_time_factor: scenario.real_time_factor.unwrap_or(1.0),
-            watchdog: seconds(scenario.watchdog_timeout.unwrap_or(DEFAULT_WATCHDOG_S)),
+            clock: spec.clock,
+            real_time_factor: spec.real_time_factor,
+            watchdog: seconds(spec.watchdog_timeout_s),
             status: Status::Running,
             fault: None,
-            at_duration: scenario.at_duration.unwrap_or_default(),
+            at_duration: spec.at_duration,
             end_step: scenario.duration_steps(),
-            scenario,
+            // What the session's metadata and `info` say it was hosted as.
+            scenario: spec.applied_to(&scenario),
             sim,
             initial,
             baseline,
@@ -225,10 +226,12 @@ impl Hosted {
         })
     }
 
-    /// Host a scenario for re-simulation: commands and watchdog trips come from a
-    /// recording (see [`Hosted::trip_watchdog`]), never from the wall clock.
+    /// Host a recorded scenario for re-simulation, as its host fields say: commands and
+    /// watchdog trips come from the recording (see [`Hosted::trip_watchdog`]), never from
+    /// the wall clock.
     pub fn new_driven(id: String, scenario: Scenario) -> Result<Self, usm_core::ScenarioError> {
-        let mut h = Self::new(id, scenario)?;
+        let spec = HostingSpec::of(&scenario)?;
+        let mut h = Self::new(id, scenario, spec)?;
         h.driven = true;
         Ok(h)
     }
@@ -545,8 +548,8 @@ impl Hosted {
         }
         Err(CommandError::Invalid(format!(
             "{what} commands need {} mode; this simulation runs in {} mode",
-            mode_name(needed),
-            mode_name(self.mode)
+            needed.name(),
+            self.mode.name()
         )))
     }
 
@@ -793,7 +796,7 @@ impl Hosted {
     }
 
     pub fn set_real_time_factor(&mut self, rtf: f64) -> Result<v1::Event, usm_core::ScenarioError> {
-        usm_core::scenario::check_real_time_factor("real_time_factor", rtf)?;
+        spec::check_real_time_factor("real_time_factor", rtf)?;
         self.real_time_factor = rtf;
         self.restart_rtf_window();
         Ok(self.event(EventKind::RateChanged, format!("real-time factor set to {rtf}"), ""))
@@ -817,8 +820,8 @@ impl Hosted {
             server_id: server_id.to_owned(),
             name: self.scenario.name.clone(),
             status: self.wire_status() as i32,
-            mode: mode_name(self.mode).into(),
-            clock: clock_name(self.clock).into(),
+            mode: self.mode.name().into(),
+            clock: self.clock.name().into(),
             real_time_factor: self.real_time_factor,
             links: u32::try_from(model.link_count()).unwrap_or(u32::MAX),
             effectors: u32::try_from(model.effector_count()).unwrap_or(u32::MAX),
@@ -848,19 +851,12 @@ impl Hosted {
     }
 }
 
-pub fn mode_name(m: RunMode) -> &'static str {
-    match m {
-        RunMode::Server => "server",
-        RunMode::Wrench => "wrench",
-        RunMode::Direct => "direct",
-    }
-}
-
-pub fn clock_name(c: ClockMode) -> &'static str {
-    match c {
-        ClockMode::Realtime => "realtime",
-        ClockMode::Fast => "fast",
-        ClockMode::Lockstep => "lockstep",
+/// Where the commands of a simulation in `mode` come from.
+fn source_of(mode: RunMode) -> Source {
+    match mode {
+        RunMode::Server => Source::Scenario,
+        RunMode::Wrench => Source::Wrench,
+        RunMode::Direct => Source::Direct,
     }
 }
 
@@ -879,7 +875,9 @@ mod tests {
         let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
         v["mode"] = serde_json::json!(mode);
         v["clock"] = serde_json::json!(clock);
-        Hosted::new("t-1".into(), Scenario::from_json(&v.to_string()).unwrap()).unwrap()
+        let scenario = Scenario::from_json(&v.to_string()).unwrap();
+        let spec = HostingSpec::of(&scenario).unwrap();
+        Hosted::new("t-1".into(), scenario, spec).unwrap()
     }
 
     /// Fuzz (seeded, bounded): random bytes and valid messages with extreme values on every
@@ -972,8 +970,9 @@ mod tests {
             v[k] = x.clone();
         }
         let c = clock::ManualClock::new();
-        let h = Hosted::with_clock("t-1".into(), Scenario::from_json(&v.to_string()).unwrap(), Arc::new(c.clone()))
-            .unwrap();
+        let scenario = Scenario::from_json(&v.to_string()).unwrap();
+        let spec = HostingSpec::of(&scenario).unwrap();
+        let h = Hosted::with_clock("t-1".into(), scenario, spec, Arc::new(c.clone())).unwrap();
         (h, c)
     }
 

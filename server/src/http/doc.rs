@@ -120,6 +120,7 @@ pub fn document(declared: utoipa::openapi::OpenApi, limits: &Limits, protected: 
         }
     }
     server_limits(&mut doc, limits);
+    host_fields(&mut doc);
     links(&mut doc);
     // The paper's first case as the example of a scenario.
     if let (Some(Value::Object(body)), Ok(example)) = (
@@ -162,6 +163,14 @@ fn links(doc: &mut Value) {
     }
 }
 
+/// The scenario file's host fields, with hosting's names, ranges and defaults: the core's
+/// schema of a scenario leaves them out (it keeps them unread), the server reads them.
+fn host_fields(doc: &mut Value) {
+    if let Some(Value::Object(props)) = doc.pointer_mut("/components/schemas/Scenario/properties") {
+        props.extend(crate::hosting::HostingSpec::schema_properties());
+    }
+}
+
 /// The core's bounds of a scenario, narrowed to this server's `--max-links` and
 /// `--max-step-hz`.
 fn server_limits(doc: &mut Value, limits: &Limits) {
@@ -182,6 +191,7 @@ fn server_limits(doc: &mut Value, limits: &Limits) {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+    use crate::hosting::spec as hs;
     use usm_core::scenario as sc;
 
     fn doc(protected: bool) -> Value {
@@ -201,10 +211,10 @@ mod tests {
         let s = "/components/schemas";
         let f = |x: &Value| x.as_f64().unwrap();
         assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/duration/maximum"))), sc::MAX_DURATION_S);
-        assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/real_time_factor/minimum"))), sc::MIN_REAL_TIME_FACTOR);
-        assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/real_time_factor/maximum"))), sc::MAX_REAL_TIME_FACTOR);
-        assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/watchdog_timeout/minimum"))), sc::MIN_WATCHDOG_TIMEOUT_S);
-        assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/watchdog_timeout/maximum"))), sc::MAX_WATCHDOG_TIMEOUT_S);
+        assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/real_time_factor/minimum"))), hs::MIN_REAL_TIME_FACTOR);
+        assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/real_time_factor/maximum"))), hs::MAX_REAL_TIME_FACTOR);
+        assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/watchdog_timeout/minimum"))), hs::MIN_WATCHDOG_TIMEOUT_S);
+        assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/watchdog_timeout/maximum"))), hs::MAX_WATCHDOG_TIMEOUT_S);
         assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/name/maxLength"))), sc::MAX_NAME_CHARS as f64);
         assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/effectors/maxItems"))), sc::MAX_EFFECTORS as f64);
         assert_eq!(f(at(&d, &format!("{s}/Scenario/properties/links/oneOf/0/properties/count/maximum"))), 100.0);
@@ -212,7 +222,7 @@ mod tests {
         assert_eq!(f(at(&d, &format!("{s}/RatesSpec/properties/step_hz/maximum"))), 500.0);
         assert_eq!(
             f(at(&d, &format!("{s}/RateRequest/properties/real_time_factor/maximum"))),
-            sc::MAX_REAL_TIME_FACTOR
+            hs::MAX_REAL_TIME_FACTOR
         );
         assert_eq!(
             f(at(&d, &format!("{s}/StepRequest/properties/steps/maximum"))),

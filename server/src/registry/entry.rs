@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use parking_lot::Mutex;
-use usm_core::scenario::ClockMode;
+use crate::hosting::ClockMode;
 use usm_proto::v1;
 use usm_proto::Message;
 use zenoh::Wait;

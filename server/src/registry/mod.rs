@@ -25,7 +25,7 @@ pub use self::entry::{panics_caught, Entry, StepDone, COMMAND_LOCK_WAIT, LOCK_WA
 pub use self::error::RegistryError;
 use crate::config::Limits;
 use crate::hosting::clock::wall_ns;
-use crate::hosting::{Hosted, StepOutput};
+use crate::hosting::{HostingSpec, Hosted, StepOutput};
 use crate::recording::{utc_stamp, Recorder, Recording, SessionFile, SessionInfo};
 use crate::scheduler::Scheduler;
 
@@ -94,7 +94,7 @@ const PROBE_STEPS: usize = 80;
 
 /// The wall time of one of the simulation's steps [s], measured on a copy of it.
 fn probe_step_cost(h: &Hosted) -> f64 {
-    if h.clock != usm_core::scenario::ClockMode::Realtime {
+    if h.clock != crate::hosting::ClockMode::Realtime {
         return 0.0;
     }
     let mut sim = h.sim().clone();
@@ -249,10 +249,12 @@ impl Registry {
     /// Parse, check limits, host and schedule a scenario.
     pub fn create(&self, json: &str) -> Result<Arc<Entry>, RegistryError> {
         let scenario = Scenario::from_json(json)?;
-        self.create_from(scenario)
+        let spec = HostingSpec::of(&scenario)?;
+        self.create_from(scenario, spec)
     }
 
-    pub fn create_from(&self, scenario: Scenario) -> Result<Arc<Entry>, RegistryError> {
+    /// Check limits, host `scenario` as `spec` says and schedule it.
+    pub fn create_from(&self, scenario: Scenario, spec: HostingSpec) -> Result<Arc<Entry>, RegistryError> {
         let l = &self.limits;
         if scenario.link_count() > l.max_links {
             return Err(RegistryError::Limit {
@@ -277,8 +279,8 @@ impl Registry {
         }
         let n = self.next_id.fetch_add(1, Ordering::Relaxed);
         let id = format!("{}-{n}", self.server_id);
-        let record = scenario.record == Some(true);
-        let mut hosted = Hosted::new(id.clone(), scenario)?;
+        let record = spec.record;
+        let mut hosted = Hosted::new(id.clone(), scenario, spec)?;
         hosted.panic_at_step = self.failpoints.step_panic_of(&hosted.scenario.name);
         hosted.hang_at_step = self.failpoints.step_hang_of(&hosted.scenario.name);
         hosted.step_cost_s = probe_step_cost(&hosted);
@@ -471,7 +473,7 @@ impl Registry {
                 Some("reset")
             }
             Control::SetRealTimeFactor(rtf) => {
-                usm_core::scenario::check_real_time_factor("real_time_factor", rtf)?;
+                crate::hosting::spec::check_real_time_factor("real_time_factor", rtf)?;
                 let (now_cores, new_cores) = (h.load_cores(), h.load_cores_at(rtf));
                 if new_cores > now_cores {
                     drop(h);
