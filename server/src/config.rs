@@ -79,6 +79,11 @@ pub struct ServeArgs {
     /// Most browser pages streaming live states at once (`/v1/live`, default 32).
     #[arg(long, env = "USMD_MAX_LIVE_PAGES")]
     pub max_live_pages: Option<usize>,
+    /// Serve Foxglove's live WebSocket protocol on this address (off by default): every
+    /// simulation and replay on the bus, with a recording's channels and schemas. Read-only;
+    /// with --api-token only on a loopback address (the protocol has no authentication).
+    #[arg(long, env = "USMD_FOXGLOVE")]
+    pub foxglove: Option<SocketAddr>,
     /// Largest recording [bytes of messages, before compression] (default 4 GiB); a
     /// recording that reaches it is closed with an event.
     #[arg(long, env = "USMD_MAX_RECORDING_BYTES")]
@@ -146,6 +151,7 @@ pub struct FileConfig {
     pub max_replays: Option<usize>,
     pub max_downloads: Option<usize>,
     pub max_live_pages: Option<usize>,
+    pub foxglove: Option<SocketAddr>,
     pub max_recording_bytes: Option<u64>,
     pub max_recording_s: Option<f64>,
     pub max_replay_file_bytes: Option<u64>,
@@ -293,6 +299,8 @@ pub struct ServeConfig {
     pub cpu_latency_us: Option<u64>,
     /// None: chosen from `cpu_latency_us`.
     pub pacing: Option<PacingChoice>,
+    /// Foxglove live's address, when on.
+    pub foxglove: Option<SocketAddr>,
 }
 
 impl ServeConfig {
@@ -333,6 +341,21 @@ impl ServeConfig {
         allowed_hosts.retain(|h| !h.is_empty());
         allowed_hosts.sort();
         allowed_hosts.dedup();
+        let api_token = match args.api_token.or(file.api_token).filter(|t| !t.is_empty()) {
+            Some(t) if t.chars().any(|c| c.is_control() || c.is_whitespace()) => {
+                anyhow::bail!("api_token: must not contain spaces or control characters")
+            }
+            t => t,
+        };
+        let foxglove = args.foxglove.or(file.foxglove);
+        if let Some(a) = foxglove {
+            // Foxglove's protocol has no authentication: a protected server shows its
+            // simulations only to its own machine.
+            anyhow::ensure!(
+                api_token.is_none() || a.ip().is_loopback(),
+                "foxglove: {a} is not a loopback address, and this server has an api_token                  (Foxglove's protocol cannot check it); use 127.0.0.1, or a TLS proxy with its own authentication"
+            );
+        }
         Ok(Self {
             http,
             allowed_hosts,
@@ -344,12 +367,7 @@ impl ServeConfig {
             },
             zenoh_config,
             demo: args.demo || file.demo.unwrap_or(false),
-            api_token: match args.api_token.or(file.api_token).filter(|t| !t.is_empty()) {
-                Some(t) if t.chars().any(|c| c.is_control() || c.is_whitespace()) => {
-                    anyhow::bail!("api_token: must not contain spaces or control characters")
-                }
-                t => t,
-            },
+            api_token,
             limits: Limits {
                 max_sims: args.max_sims.or(file.max_sims).unwrap_or(d.max_sims),
                 max_links: args.max_links.or(file.max_links).unwrap_or(d.max_links),
@@ -383,6 +401,7 @@ impl ServeConfig {
             record_dir: args.record_dir.or(file.record_dir).unwrap_or_else(|| PathBuf::from("recordings")),
             cpu_latency_us: args.cpu_latency_us.or(file.cpu_latency_us),
             pacing: args.pacing.or(file.pacing),
+            foxglove,
         })
     }
 

@@ -95,6 +95,15 @@ pub async fn run(
             }
         }
     }
+    let foxglove = match config.foxglove {
+        Some(addr) => {
+            let live = crate::foxglove_live::FoxgloveLive::start(session.clone(), addr, &config.server_id).await?;
+            // One line that tests and scripts can wait for.
+            println!("usmd foxglove ws://{}", live.addr);
+            Some(live)
+        }
+        None => None,
+    };
     let watch = tokio::spawn(watch_stuck(scheduler.clone()));
     let app = router(ApiState {
         registry: registry.clone(),
@@ -127,6 +136,9 @@ pub async fn run(
     }
     tracing::info!("shutting down");
     watch.abort();
+    if let Some(live) = foxglove {
+        live.stop(timeout).await;
+    }
     let workers = scheduler.clone();
     tokio::task::spawn_blocking(move || workers.stop(timeout)).await.ok();
     // Every open recording gets its summary and index before the process exits.

@@ -4,6 +4,7 @@
 //!   the hosting room's [`crate::hosting::RecordSink`]); the file layout, the Foxglove scene.
 //! - [`reader`]: a session file read back, whole or as a streaming [`reader::Cursor`];
 //!   `usmd recover` for a file a crash left without summary.
+//! - [`scene`]: the robot as Foxglove draws it (shared with the Foxglove live server).
 //! - [`resim`]: re-simulation of a recorded session from its commands, checked against its
 //!   states.
 //!
@@ -12,6 +13,7 @@
 
 pub mod reader;
 pub mod resim;
+pub mod scene;
 pub mod writer;
 
 pub use writer::{

@@ -35,11 +35,11 @@ use std::time::{Duration, Instant};
 use foxglove::Encode as _;
 use mcap::write::NoSeek;
 use parking_lot::Mutex;
-use usm_core::kinematics::LinkFrames;
 use usm_core::model::Model;
 use usm_proto::v1::{self, EventKind};
 use usm_proto::Message;
 
+use super::scene::SceneBuilder;
 use crate::keys;
 
 /// The recording format, in the session metadata. Readers refuse other major versions.
@@ -53,8 +53,6 @@ pub const SESSION_METADATA: &str = "usm.session";
 pub const QUEUE_BYTES: usize = 256 << 20;
 /// Longest time a recorded message waits in memory before it is in the file.
 pub const FLUSH_INTERVAL: Duration = Duration::from_millis(250);
-/// How often the links' scene entities are declared again [ns of simulated time].
-const SCENE_REDECLARE_NS: u64 = 1_000_000_000;
 /// Uncompressed chunk size at which a chunk is closed early.
 const CHUNK_BYTES: u64 = 1 << 20;
 
@@ -105,15 +103,12 @@ pub struct SessionFile {
     channels: [u16; 6],
     scene: u16,
     tf: u16,
-    model: Arc<Model>,
-    frames: LinkFrames,
+    scene_builder: SceneBuilder,
     sequence: u32,
     last_flush: Instant,
     unflushed: bool,
     /// Losses already written into the file as an event.
     loss_written: u64,
-    /// Log time at which the links' entities were last declared (see [`SCENE_REDECLARE_NS`]).
-    links_declared_ns: Option<u64>,
     sim_id: String,
     /// Message bytes written (uncompressed), for the size limit.
     bytes: u64,
@@ -175,20 +170,17 @@ impl SessionFile {
             ))
             .map_err(mc)?;
         writer.flush().map_err(mc)?;
-        let n = model.link_count();
         Ok(Self {
             path: path.to_owned(),
             writer,
             channels,
             scene,
             tf,
-            model,
-            frames: LinkFrames::with_links(n),
+            scene_builder: SceneBuilder::new(model),
             sequence: 0,
             last_flush: Instant::now(),
             unflushed: false,
             loss_written: 0,
-            links_declared_ns: None,
             sim_id: info.sim_id.clone(),
             bytes: 0,
             first_log_ns: None,
@@ -267,99 +259,13 @@ impl SessionFile {
         Ok(())
     }
 
-    /// The robot for Foxglove: each link an entity in its own frame, declared once (and again
-    /// every [`SCENE_REDECLARE_NS`] of simulated time, so that a player that seeks finds it
-    /// soon), then per state only the frames' transforms (world -> each link) and the effector
-    /// forces as arrows. The links' boxes need not be rewritten with every state.
+    /// The robot for Foxglove (see [`SceneBuilder`]).
     fn write_scene(&mut self, s: &v1::State, log_ns: u64, publish_ns: u64) -> Result<(), RecordError> {
-        use foxglove::messages as fg;
-        let n = self.model.link_count();
-        if s.psi.len() != n {
-            return Ok(());
+        let Some(m) = self.scene_builder.draw(s, log_ns) else { return Ok(()) };
+        if let Some(scene) = &m.scene {
+            self.put(self.scene, log_ns, publish_ns, scene)?;
         }
-        let p = s.p_cm.map_or([0.0; 2], |v| [v.x, v.y]);
-        let zeros = vec![0.0; n];
-        self.frames.update(&self.model, &s.psi, p, &zeros, [0.0; 2]);
-        let stamp = fg::Timestamp::new(
-            u32::try_from(log_ns / 1_000_000_000).unwrap_or(u32::MAX),
-            u32::try_from(log_ns % 1_000_000_000).unwrap_or(0),
-        );
-        let yaw = |a: f64| fg::Quaternion { x: 0.0, y: 0.0, z: (a / 2.0).sin(), w: (a / 2.0).cos() };
-        let point = |x: f64, y: f64| fg::Vector3 { x, y, z: 0.0 };
-        let link_frame = |i: usize| format!("link_{}", i + 1);
-        let mut entities = Vec::new();
-        let due = self.links_declared_ns.is_none_or(|t| log_ns < t || log_ns - t >= SCENE_REDECLARE_NS);
-        if due {
-            self.links_declared_ns = Some(log_ns);
-            for i in 0..n {
-                let l = self.model.links[i].half_length_m;
-                // Links are drawn as boxes 2 l long and l / 2 wide; the head (last link) in orange.
-                let color = if i + 1 == n {
-                    fg::Color { r: 1.0, g: 0.55, b: 0.1, a: 1.0 }
-                } else {
-                    fg::Color { r: 0.2, g: 0.5, b: 0.9, a: 1.0 }
-                };
-                entities.push(fg::SceneEntity {
-                    timestamp: Some(stamp),
-                    frame_id: link_frame(i),
-                    id: link_frame(i),
-                    frame_locked: true,
-                    cubes: vec![fg::CubePrimitive {
-                        pose: Some(fg::Pose { position: Some(point(0.0, 0.0)), orientation: Some(yaw(0.0)) }),
-                        size: Some(fg::Vector3 { x: 2.0 * l, y: 0.5 * l, z: 0.5 * l }),
-                        color: Some(color),
-                    }],
-                    ..Default::default()
-                });
-            }
-        }
-        // Effector forces as arrows from the link centre, 0.1 m per newton.
-        let mut arrows = Vec::new();
-        for (e, f) in self.model.effectors.iter().zip(&s.effector_forces) {
-            if f.abs() < 1e-9 || e.link >= n {
-                continue;
-            }
-            let [x, y] = self.frames.position_m[e.link];
-            let dir = s.psi[e.link] + e.angle_rad + if *f < 0.0 { std::f64::consts::PI } else { 0.0 };
-            let length = 0.1 * f.abs();
-            arrows.push(fg::ArrowPrimitive {
-                pose: Some(fg::Pose { position: Some(point(x, y)), orientation: Some(yaw(dir)) }),
-                shaft_length: 0.8 * length,
-                shaft_diameter: 0.01,
-                head_length: 0.2 * length,
-                head_diameter: 0.025,
-                color: Some(fg::Color { r: 0.9, g: 0.1, b: 0.1, a: 1.0 }),
-            });
-        }
-        if !self.model.effectors.is_empty() {
-            // Replaced with every state (an empty list clears the arrows of zero forces).
-            entities.push(fg::SceneEntity {
-                timestamp: Some(stamp),
-                frame_id: "world".into(),
-                id: "forces".into(),
-                arrows,
-                ..Default::default()
-            });
-        }
-        if !entities.is_empty() {
-            let scene = fg::SceneUpdate { deletions: Vec::new(), entities };
-            // Both are prost messages: encoding cannot fail.
-            self.put(self.scene, log_ns, publish_ns, &scene.encode_to_vec())?;
-        }
-        let transforms = (0..n)
-            .map(|i| {
-                let [x, y] = self.frames.position_m[i];
-                fg::FrameTransform {
-                    timestamp: Some(stamp),
-                    parent_frame_id: "world".into(),
-                    child_frame_id: link_frame(i),
-                    translation: Some(point(x, y)),
-                    rotation: Some(yaw(s.psi[i])),
-                }
-            })
-            .collect();
-        let tf = fg::FrameTransforms { transforms };
-        self.put(self.tf, log_ns, publish_ns, &tf.encode_to_vec())
+        self.put(self.tf, log_ns, publish_ns, &m.tf)
     }
 
     /// Close the current chunk and hand everything to the OS when the interval has passed.

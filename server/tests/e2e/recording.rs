@@ -1,6 +1,7 @@
 //! Recording to MCAP, re-simulation, crash recovery and replay, against real `usmd`
 //! processes (issue 4).
 
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
@@ -937,4 +938,165 @@ fn a_replay_is_paused_sought_and_sped_up_over_rest() {
     assert_eq!(s, 400, "{v}");
     let (s, _) = server.request("POST", "/v1/replays/nope.replay1/control", Some(r#"{"action": "pause"}"#));
     assert_eq!(s, 404);
+}
+
+/// A Foxglove WebSocket client, as the Foxglove app speaks the protocol: the channels it was
+/// advertised, and its subscriptions.
+struct FoxClient {
+    ws: tungstenite::WebSocket<TcpStream>,
+    /// topic -> (channel id, schema name)
+    channels: std::collections::BTreeMap<String, (u64, String)>,
+}
+
+impl FoxClient {
+    fn connect(addr: &str) -> Self {
+        use tungstenite::client::IntoClientRequest;
+        let stream = TcpStream::connect(addr).unwrap();
+        stream.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut req = format!("ws://{addr}/").into_client_request().unwrap();
+        req.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+        let (ws, _) = tungstenite::client(req, stream).unwrap();
+        Self { ws, channels: Default::default() }
+    }
+
+    /// Read until `done` holds or the time is up; binary messages go to `on_data`
+    /// (subscription id, log time, payload).
+    fn read_until(
+        &mut self,
+        timeout: Duration,
+        mut on_data: impl FnMut(u32, u64, &[u8]),
+        mut done: impl FnMut(&Self) -> bool,
+    ) {
+        use tungstenite::Message as Ws;
+        let t0 = Instant::now();
+        while t0.elapsed() < timeout && !done(self) {
+            match self.ws.read().unwrap() {
+                Ws::Text(t) => {
+                    let m: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+                    match m["op"].as_str() {
+                        Some("advertise") => {
+                            for c in m["channels"].as_array().unwrap() {
+                                self.channels.insert(
+                                    c["topic"].as_str().unwrap().to_owned(),
+                                    (c["id"].as_u64().unwrap(), c["schemaName"].as_str().unwrap().to_owned()),
+                                );
+                            }
+                        }
+                        Some("unadvertise") => {
+                            let gone: Vec<u64> =
+                                m["channelIds"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap()).collect();
+                            self.channels.retain(|_, (id, _)| !gone.contains(id));
+                        }
+                        _ => {}
+                    }
+                }
+                Ws::Binary(b) if b.first() == Some(&1) && b.len() >= 13 => {
+                    let sub = u32::from_le_bytes(b[1..5].try_into().unwrap());
+                    let log_ns = u64::from_le_bytes(b[5..13].try_into().unwrap());
+                    on_data(sub, log_ns, &b[13..]);
+                }
+                _ => {}
+            }
+        }
+    }
+
+    fn subscribe(&mut self, subs: &[(u32, &str)]) {
+        let list: Vec<serde_json::Value> =
+            subs.iter().map(|(id, topic)| json!({"id": id, "channelId": self.channels[*topic].0})).collect();
+        self.ws.send(tungstenite::Message::text(json!({"op": "subscribe", "subscriptions": list}).to_string())).unwrap();
+    }
+}
+
+/// Issue 18: `usmd serve --foxglove` serves every simulation and replay with a recording's
+/// channels and schemas; a Foxglove client that subscribes gets the states, the robot's
+/// links declared and their transforms (which agree with the states), and one that stops
+/// reading slows nothing.
+#[test]
+fn foxglove_live_serves_every_simulation_and_replay_and_a_stalled_client_slows_nothing() {
+    use foxglove::messages as fg;
+    let dir = scratch("foxlive");
+    record_paper_case(&dir.join("run.mcap"), "5");
+    let port = free_port();
+    let fox = format!("127.0.0.1:{port}");
+    let server = Server::start("fox", &["--demo", "--foxglove", &fox, "--record-dir", dir.to_str().unwrap()]);
+    let (_, v) = server.request("GET", "/v1/sims", None);
+    let ids: Vec<String> = v["sims"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap().to_owned()).collect();
+    let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "run.mcap", "loop": true}"#));
+    assert_eq!(s, 201, "{v}");
+    let replay = v["sim_id"].as_str().or(v["id"].as_str()).unwrap().to_owned();
+    let replay_key = format!("usm/v1/sims/{replay}/foxglove/tf");
+
+    // A client that subscribes to everything and never reads again.
+    let mut stalled = FoxClient::connect(&fox);
+    stalled.read_until(T, |_, _, _| {}, |c| ids.iter().all(|id| c.channels.contains_key(&format!("usm/v1/sims/{id}/foxglove/tf"))));
+    let all: Vec<(u32, String)> = stalled.channels.keys().enumerate().map(|(i, t)| (i as u32 + 1, t.clone())).collect();
+    stalled.subscribe(&all.iter().map(|(i, t)| (*i, t.as_str())).collect::<Vec<_>>());
+
+    let mut c = FoxClient::connect(&fox);
+    let sim = &ids[0];
+    let topic = |suffix: &str| format!("usm/v1/sims/{sim}/{suffix}");
+    c.read_until(T, |_, _, _| {}, |c| c.channels.contains_key(&topic("foxglove/tf")) && c.channels.contains_key(&replay_key));
+    // The schemas of a recording.
+    assert_eq!(c.channels[&topic("state")].1, "usm.v1.State");
+    assert_eq!(c.channels[&topic("events")].1, "usm.v1.Event");
+    assert_eq!(c.channels[&topic("foxglove/scene")].1, "foxglove.SceneUpdate");
+    assert_eq!(c.channels[&topic("foxglove/tf")].1, "foxglove.FrameTransforms");
+    assert!(c.channels.contains_key(&format!("usm/v1/sims/{replay}/foxglove/scene")), "{:?}", c.channels.keys());
+    let (st, tf, sc) = (topic("state"), topic("foxglove/tf"), topic("foxglove/scene"));
+    let replay_tf = format!("usm/v1/sims/{replay}/foxglove/tf");
+    c.subscribe(&[(1, &st), (2, &tf), (3, &sc), (4, &replay_tf)]);
+    let mut states = std::collections::BTreeMap::new();
+    let mut transforms = std::collections::BTreeMap::new();
+    let mut links_declared = 0;
+    let mut replay_tfs = 0;
+    let t0 = Instant::now();
+    c.read_until(
+        Duration::from_secs(3),
+        |sub, log_ns, payload| match sub {
+            1 => {
+                states.insert(log_ns, v1::State::decode(payload).unwrap());
+            }
+            2 => {
+                transforms.insert(log_ns, fg::FrameTransforms::decode(payload).unwrap());
+            }
+            3 => {
+                let s = fg::SceneUpdate::decode(payload).unwrap();
+                links_declared += s.entities.iter().filter(|e| !e.cubes.is_empty()).count();
+            }
+            4 => replay_tfs += 1,
+            _ => panic!("subscription {sub}"),
+        },
+        |_| false,
+    );
+    let secs = t0.elapsed().as_secs_f64();
+    // Published at 50/s.
+    assert!(states.len() as f64 / secs > 30.0, "{} states in {secs:.1} s", states.len());
+    assert!(transforms.len() as f64 / secs > 30.0, "{} transforms in {secs:.1} s", transforms.len());
+    assert!(replay_tfs > 30, "{replay_tfs} transforms of the replay");
+    // A new viewer has the 16 links declared at once (then once a second).
+    assert!(links_declared >= 16, "{links_declared} link entities");
+    // Each link's frame turns with that link's angle in the state of the same time.
+    let mut matched = 0;
+    for (t, s) in &states {
+        let Some(f) = transforms.get(t) else { continue };
+        assert_eq!(f.transforms.len(), s.psi.len());
+        for (i, (tr, psi)) in f.transforms.iter().zip(&s.psi).enumerate() {
+            assert_eq!(tr.child_frame_id, format!("link_{}", i + 1));
+            let q = tr.rotation.unwrap();
+            assert!((q.z - (psi / 2.0).sin()).abs() < 1e-12 && (q.w - (psi / 2.0).cos()).abs() < 1e-12);
+        }
+        matched += 1;
+    }
+    assert!(matched > 30, "{matched} states with their transforms");
+    // The stalled client, meanwhile, slowed no simulation.
+    let before = server.sim(sim)["step"].as_u64().unwrap();
+    std::thread::sleep(Duration::from_secs(1));
+    let n = server.sim(sim)["step"].as_u64().unwrap() - before;
+    assert!((80..=120).contains(&n), "{n} steps in 1 s");
+    // A deleted simulation's channels are withdrawn.
+    let (s, _) = server.request("DELETE", &format!("/v1/sims/{sim}"), None);
+    assert_eq!(s, 204);
+    c.read_until(T, |_, _, _| {}, |c| !c.channels.contains_key(&st));
+    assert!(!c.channels.contains_key(&st), "{st} still advertised");
+    drop(stalled);
 }
