@@ -165,6 +165,7 @@ fn no_room_of_the_server_imports_in_a_cycle() {
         "scheduler",
         "config",
         "replay",
+        "foxglove_live",
         "registry",
         "bus",
         "http",
