@@ -9,9 +9,9 @@
 use std::time::{Duration, Instant};
 
 use usm_core::control::JointDrive;
-use usm_proto::vocab::{ClockMode, RunMode};
 use usm_core::{Scenario, Simulation};
 use usm_proto::v1;
+use usm_proto::vocab::{ClockMode, RunMode};
 
 use crate::{Client, ClientError, JointCommandKind};
 

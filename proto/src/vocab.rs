@@ -310,7 +310,8 @@ pub fn python_module() -> String {
         let _ = writeln!(s, "    {}: {:?},", a as i32, control_action_name(a));
     }
     s.push_str("}\n\n# Hosting choices of a scenario (the first of each is the default).\n");
-    let list = |names: Vec<&str>| format!("({})", names.iter().map(|n| format!("{n:?}")).collect::<Vec<_>>().join(", "));
+    let list =
+        |names: Vec<&str>| format!("({})", names.iter().map(|n| format!("{n:?}")).collect::<Vec<_>>().join(", "));
     let _ = writeln!(s, "MODES = {}", list(RunMode::ALL.iter().map(|m| m.name()).collect()));
     let _ = writeln!(s, "CLOCKS = {}", list(ClockMode::ALL.iter().map(|m| m.name()).collect()));
     let _ = writeln!(s, "AT_DURATION = {}", list(AtDuration::ALL.iter().map(|m| m.name()).collect()));
@@ -347,7 +348,10 @@ mod tests {
         for a in AtDuration::ALL {
             assert_eq!(AtDuration::from_name(a.name()), Some(*a));
         }
-        assert_eq!((RunMode::default(), ClockMode::default(), AtDuration::default()), (RunMode::Server, ClockMode::Realtime, AtDuration::Finish));
+        assert_eq!(
+            (RunMode::default(), ClockMode::default(), AtDuration::default()),
+            (RunMode::Server, ClockMode::Realtime, AtDuration::Finish)
+        );
     }
 
     /// The Python client's copy of the vocabulary is this module's, byte for byte.

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use usm_core::{Scenario, Simulation, StepError};
 
-use crate::hosting::{HostingSpec, Hosted, Status};
+use crate::hosting::{Hosted, HostingSpec, Status};
 
 /// Per-run figures printed after a batch run.
 #[derive(Debug, Clone, PartialEq)]

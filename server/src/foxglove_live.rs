@@ -11,13 +11,20 @@
 //! to that robot's scene. Slow Foxglove clients lose messages, never block: each has the
 //! crate's bounded backlog ([`BACKLOG`]). It only publishes: no client publishing, services
 //! or parameters.
+//!
+//! Each replay also gets a Foxglove server of its own (same host, a port of the system's
+//! choosing, in the replay's REST view and `info`-less log line) with Foxglove's playback
+//! control: one timeline per connection is what the protocol offers, and a replay is one
+//! timeline. Play, pause, seek and speed become the replay's `control` requests on the bus,
+//! so a replay of a connected server can be driven too.
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::Duration;
 
-use foxglove::{Context, PartialMetadata, RawChannel, Schema};
+use foxglove::websocket::{Capability, PlaybackCommand, PlaybackControlRequest, PlaybackState, PlaybackStatus};
+use foxglove::{Context, PartialMetadata, RawChannel, Schema, WebSocketServerHandle};
 use parking_lot::Mutex;
 use usm_core::Scenario;
 use usm_proto::v1;
@@ -32,6 +39,8 @@ use crate::recording::scene::SceneBuilder;
 pub const BACKLOG: usize = 1024;
 /// Most robots shown at once (this server's, its peers' and replays together).
 pub const MAX_ROBOTS: usize = 1024;
+/// Most replays with a Foxglove server of their own at once.
+pub const MAX_REPLAY_SERVERS: usize = 32;
 /// How often the bus is asked which simulations exist.
 const DISCOVERY_PERIOD: Duration = Duration::from_secs(1);
 /// Rounds a simulation may miss before its channels are removed.
@@ -64,18 +73,23 @@ impl Robot {
         }
     }
 
-    fn on_state(&self, payload: &[u8]) {
+    /// Relay a state (decoded and drawn only for subscribers; `decode` for its log time).
+    fn on_state(&self, payload: &[u8], decode: bool) -> Option<u64> {
         let watched = self.scene.has_sinks() || self.tf.has_sinks();
         if !watched && !self.state.has_sinks() {
             *self.scene_watched.lock() = false;
-            return;
+            if !decode {
+                return None;
+            }
         }
-        let Ok(s) = v1::State::decode(payload) else { return };
+        let s = v1::State::decode(payload).ok()?;
         let log_ns = ns_of(s.time_s);
-        self.state.log_with_meta(payload, PartialMetadata::with_log_time(log_ns));
+        if self.state.has_sinks() {
+            self.state.log_with_meta(payload, PartialMetadata::with_log_time(log_ns));
+        }
         if !watched {
             *self.scene_watched.lock() = false;
-            return;
+            return Some(log_ns);
         }
         let mut b = self.builder.lock();
         {
@@ -91,6 +105,7 @@ impl Robot {
             }
             self.tf.log_with_meta(&m.tf, PartialMetadata::with_log_time(log_ns));
         }
+        Some(log_ns)
     }
 
     fn on_event(&self, payload: &[u8]) {
@@ -113,12 +128,106 @@ fn ns_of(time_s: f64) -> u64 {
 
 type Robots = Arc<Mutex<HashMap<String, Arc<Robot>>>>;
 
+/// A replay's own Foxglove server, with playback control.
+struct ReplayServer {
+    robot: Arc<Robot>,
+    handle: Mutex<Option<WebSocketServerHandle>>,
+    addr: SocketAddr,
+}
+
+impl ReplayServer {
+    fn on_state(&self, payload: &[u8]) {
+        if let Some(ns) = self.robot.on_state(payload, true) {
+            if let Some(h) = &*self.handle.lock() {
+                h.broadcast_time(ns);
+            }
+        }
+    }
+
+    fn stop(&self) {
+        self.robot.close();
+        if let Some(h) = self.handle.lock().take() {
+            drop(h.stop());
+        }
+    }
+}
+
+type ReplayServers = Arc<Mutex<HashMap<String, Arc<ReplayServer>>>>;
+
+/// Foxglove's playback control of one replay, as the replay's `control` requests.
+struct PlaybackListener {
+    session: zenoh::Session,
+    sim_id: String,
+}
+
+impl PlaybackListener {
+    fn control(&self, req: v1::ControlRequest) -> Result<v1::ControlReply, String> {
+        use usm_proto::Message as _;
+        let replies = self
+            .session
+            .get(keys::control(&self.sim_id))
+            .payload(req.encode_to_vec())
+            .timeout(Duration::from_secs(1))
+            .wait()
+            .map_err(|e| e.to_string())?;
+        let reply = replies.recv_timeout(Duration::from_secs(1)).map_err(|e| e.to_string())?.ok_or("no reply")?;
+        let sample = reply.result().map_err(|e| format!("{e:?}"))?;
+        let r = v1::ControlReply::decode(&*sample.payload().to_bytes()).map_err(|e| e.to_string())?;
+        if r.ok {
+            Ok(r)
+        } else {
+            Err(r.error)
+        }
+    }
+}
+
+impl foxglove::websocket::ServerListener for PlaybackListener {
+    fn on_playback_control_request(&self, request: PlaybackControlRequest) -> Option<PlaybackState> {
+        use usm_proto::v1::ControlAction as A;
+        let ask = |action: A, f: &dyn Fn(&mut v1::ControlRequest)| {
+            let mut req = v1::ControlRequest { action: action as i32, ..Default::default() };
+            f(&mut req);
+            let r = self.control(req);
+            if let Err(e) = &r {
+                tracing::warn!(replay = %self.sim_id, "foxglove playback control: {e}");
+            }
+            r.ok()
+        };
+        let mut last = None;
+        if let Some(t_ns) = request.seek_time {
+            last = ask(A::Seek, &|r| r.seek_time_s = t_ns as f64 * 1e-9).or(last);
+        }
+        let speed = f64::from(request.playback_speed);
+        if speed.is_finite() && speed > 0.0 {
+            let rate =
+                speed.clamp(crate::hosting::spec::MIN_REAL_TIME_FACTOR, crate::hosting::spec::MAX_REAL_TIME_FACTOR);
+            last = ask(A::SetRealTimeFactor, &|r| r.real_time_factor = rate).or(last);
+        }
+        let (action, status) = match request.playback_command {
+            PlaybackCommand::Play => (A::Resume, PlaybackStatus::Playing),
+            PlaybackCommand::Pause => (A::Pause, PlaybackStatus::Paused),
+        };
+        last = ask(action, &|_| {}).or(last);
+        let info = last.and_then(|r| r.info).unwrap_or_default();
+        let status = if info.status == v1::SimStatus::Finished as i32 { PlaybackStatus::Ended } else { status };
+        Some(PlaybackState {
+            status,
+            current_time: ns_of(info.time_s),
+            playback_speed: info.real_time_factor as f32,
+            did_seek: request.seek_time.is_some(),
+            request_id: Some(request.request_id),
+        })
+    }
+}
+
 /// The running Foxglove server; dropping it stops it.
 pub struct FoxgloveLive {
     pub addr: SocketAddr,
-    handle: Option<foxglove::WebSocketServerHandle>,
+    handle: Mutex<Option<foxglove::WebSocketServerHandle>>,
     discovery: tokio::task::JoinHandle<()>,
     robots: Robots,
+    replays: ReplayServers,
+    session: zenoh::Session,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
 
@@ -171,29 +280,52 @@ impl FoxgloveLive {
             .map_err(|e| start_err(e.to_string()))?;
         let addr = SocketAddr::new(addr.ip(), handle.port());
         let robots: Robots = Arc::default();
+        let replays: ReplayServers = Arc::default();
         let bus = |e: zenoh::Error| FoxgloveLiveError::Bus(e.to_string());
         let mut subscribers = Vec::new();
         for (suffix, is_state) in [(Topic::State.suffix(), true), (Topic::Events.suffix(), false)] {
             let r = robots.clone();
+            let rs = replays.clone();
             let sub = session
                 .declare_subscriber(format!("{}/sims/*/{suffix}", keys::ROOT))
                 .callback(move |sample| {
                     let Some(id) = sim_of(sample.key_expr().as_str()) else { return };
-                    let Some(robot) = r.lock().get(id).cloned() else { return };
+                    let robot = r.lock().get(id).cloned();
+                    let replay = rs.lock().get(id).cloned();
+                    if robot.is_none() && replay.is_none() {
+                        return;
+                    }
                     let payload = sample.payload().to_bytes();
                     if is_state {
-                        robot.on_state(&payload);
+                        if let Some(robot) = robot {
+                            robot.on_state(&payload, false);
+                        }
+                        if let Some(replay) = replay {
+                            replay.on_state(&payload);
+                        }
                     } else {
-                        robot.on_event(&payload);
+                        for robot in robot.iter().chain(replay.as_ref().map(|r| &r.robot)) {
+                            robot.on_event(&payload);
+                        }
                     }
                 })
                 .wait()
                 .map_err(bus)?;
             subscribers.push(sub);
         }
-        let discovery = tokio::spawn(discover(session, ctx, robots.clone()));
+        let follow =
+            Follow { session: session.clone(), ctx, robots: robots.clone(), replays: replays.clone(), host: addr.ip() };
+        let discovery = tokio::spawn(discover(follow));
         tracing::info!(%addr, "foxglove live: ws://{addr}");
-        Ok(Self { addr, handle: Some(handle), discovery, robots, _subscribers: subscribers })
+        Ok(Self {
+            addr,
+            handle: Mutex::new(Some(handle)),
+            discovery,
+            robots,
+            replays,
+            session,
+            _subscribers: subscribers,
+        })
     }
 
     /// Ids of the simulations shown now.
@@ -203,10 +335,29 @@ impl FoxgloveLive {
         ids
     }
 
+    /// The address of a replay's own Foxglove server (with playback control), opening it
+    /// now if discovery has not yet; `None` when the replay is unknown or the servers are full.
+    pub async fn replay_server(&self, sim_id: &str) -> Option<SocketAddr> {
+        if let Some(r) = self.replays.lock().get(sim_id) {
+            return Some(r.addr);
+        }
+        let info = info_of(&self.session, sim_id).await?;
+        open_replay(&self.session, &self.replays, self.addr.ip(), &info).await
+    }
+
+    /// The address of a replay's own Foxglove server, if it has one.
+    pub fn replay_server_now(&self, sim_id: &str) -> Option<SocketAddr> {
+        self.replays.lock().get(sim_id).map(|r| r.addr)
+    }
+
     /// Stop serving (bounded: the crate closes its clients' connections).
-    pub async fn stop(mut self, timeout: Duration) {
+    pub async fn stop(&self, timeout: Duration) {
         self.discovery.abort();
-        if let Some(h) = self.handle.take() {
+        for r in std::mem::take(&mut *self.replays.lock()).into_values() {
+            r.stop();
+        }
+        let handle = self.handle.lock().take();
+        if let Some(h) = handle {
             if tokio::time::timeout(timeout, h.stop().wait()).await.is_err() {
                 tracing::warn!("foxglove live: clients did not close in time");
             }
@@ -217,7 +368,10 @@ impl FoxgloveLive {
 impl Drop for FoxgloveLive {
     fn drop(&mut self) {
         self.discovery.abort();
-        if let Some(h) = self.handle.take() {
+        for r in std::mem::take(&mut *self.replays.lock()).into_values() {
+            r.stop();
+        }
+        if let Some(h) = self.handle.lock().take() {
             drop(h.stop());
         }
     }
@@ -260,12 +414,61 @@ async fn info_of(session: &zenoh::Session, sim_id: &str) -> Option<v1::SimInfo> 
     None
 }
 
-/// Follow the bus: channels for new simulations, removed for those gone.
-async fn discover(session: zenoh::Session, ctx: Arc<Context>, robots: Robots) {
+/// What discovery keeps up to date.
+struct Follow {
+    session: zenoh::Session,
+    ctx: Arc<Context>,
+    robots: Robots,
+    replays: ReplayServers,
+    host: std::net::IpAddr,
+}
+
+/// Open a replay's own Foxglove server: its timeline spans the replay's window.
+async fn open_replay(
+    session: &zenoh::Session,
+    replays: &ReplayServers,
+    host: std::net::IpAddr,
+    info: &v1::SimInfo,
+) -> Option<SocketAddr> {
+    if info.replay_id.is_empty() || replays.lock().len() >= MAX_REPLAY_SERVERS {
+        return None;
+    }
+    let ctx = Context::new();
+    let robot = Arc::new(robot(&ctx, info)?);
+    let (start, end) = (ns_of(info.replay_start_s), ns_of(info.replay_end_s));
+    let listener = Arc::new(PlaybackListener { session: session.clone(), sim_id: info.sim_id.clone() });
+    let handle = foxglove::WebSocketServer::new()
+        .name(format!("usmd replay {}", info.sim_id))
+        .bind(host.to_string(), 0)
+        .context(&ctx)
+        .capabilities([Capability::Time])
+        .playback_time_range(start, end.max(start))
+        .listener(listener)
+        .message_backlog_size(BACKLOG)
+        .start()
+        .await
+        .map_err(|e| tracing::warn!(replay = %info.sim_id, "foxglove live: its server: {e}"))
+        .ok()?;
+    let addr = SocketAddr::new(host, handle.port());
+    let server = Arc::new(ReplayServer { robot, handle: Mutex::new(Some(handle)), addr });
+    let mut map = replays.lock();
+    if let Some(other) = map.get(&info.sim_id) {
+        // Opened meanwhile (a REST request and discovery at once): keep that one.
+        server.stop();
+        return Some(other.addr);
+    }
+    map.insert(info.sim_id.clone(), server);
+    tracing::info!(replay = %info.sim_id, "foxglove live: replay with playback control on ws://{addr}");
+    Some(addr)
+}
+
+/// Follow the bus: channels for new simulations, removed for those gone; a Foxglove server
+/// of its own for each replay.
+async fn discover(f: Follow) {
     loop {
-        if let Some(ids) = alive(&session).await {
+        if let Some(ids) = alive(&f.session).await {
             let new: Vec<String> = {
-                let map = robots.lock();
+                let map = f.robots.lock();
                 for (id, r) in map.iter() {
                     let mut missed = r.missed.lock();
                     *missed = if ids.contains(id) { 0 } else { *missed + 1 };
@@ -274,24 +477,35 @@ async fn discover(session: zenoh::Session, ctx: Arc<Context>, robots: Robots) {
             };
             tracing::debug!(alive = ids.len(), new = new.len(), "foxglove live: simulations on the bus");
             for id in new {
-                if robots.lock().len() >= MAX_ROBOTS {
+                if f.robots.lock().len() >= MAX_ROBOTS {
                     break;
                 }
-                let Some(info) = info_of(&session, &id).await else { continue };
-                match robot(&ctx, &info) {
+                let Some(info) = info_of(&f.session, &id).await else { continue };
+                match robot(&f.ctx, &info) {
                     Some(r) => {
-                        robots.lock().insert(id, Arc::new(r));
+                        f.robots.lock().insert(id.clone(), Arc::new(r));
                     }
                     None => tracing::debug!(sim = %id, "foxglove live: its scenario does not parse"),
                 }
+                if !info.replay_id.is_empty() && !f.replays.lock().contains_key(&id) {
+                    open_replay(&f.session, &f.replays, f.host, &info).await;
+                }
             }
-            robots.lock().retain(|_, r| {
+            let mut gone = Vec::new();
+            f.robots.lock().retain(|id, r| {
                 let keep = *r.missed.lock() < MISSED_ROUNDS;
                 if !keep {
                     r.close();
+                    gone.push(id.clone());
                 }
                 keep
             });
+            let mut replays = f.replays.lock();
+            for id in gone {
+                if let Some(r) = replays.remove(&id) {
+                    r.stop();
+                }
+            }
         }
         tokio::time::sleep(DISCOVERY_PERIOD).await;
     }

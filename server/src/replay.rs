@@ -123,7 +123,7 @@ struct Shared {
 }
 
 /// How a replayed message's payload is made from the recorded one.
-#[derive(Clone, Copy)]
+#[derive(Clone, Copy, PartialEq, Eq)]
 enum OutKind {
     State,
     Event,
@@ -328,6 +328,7 @@ impl Replay {
             }),
             wake: Condvar::new(),
         });
+        let window_s = (scan.first_ns as f64 * 1e-9, scan.last_ns as f64 * 1e-9);
         let info = {
             let shared = shared.clone();
             let (sim_id, replay_id, recorded_id) = (sim_id.clone(), replay_id.clone(), recorded_id.clone());
@@ -350,6 +351,8 @@ impl Replay {
                     scenario_json: scenario_json.clone(),
                     replay_id: replay_id.clone(),
                     replay_of: recorded_id.clone(),
+                    replay_start_s: window_s.0,
+                    replay_end_s: window_s.1,
                     ..Default::default()
                 }
             }
@@ -501,6 +504,8 @@ fn run(
         *pending = None;
         *at_end = false;
     };
+    // A seek shows the state it lands on even while paused (a player scrubbing its timeline).
+    let mut show_frame = false;
     loop {
         let mut c = s.ctl.lock();
         if c.stop {
@@ -511,6 +516,8 @@ fn run(
             skip_to_ns = (t * 1e9) as u64;
             base = None;
             c.finished = false;
+            c.position_s = t;
+            show_frame = true;
         }
         if std::mem::take(&mut c.restart) {
             rewind(&mut cursor, &mut pending, &mut at_end);
@@ -518,7 +525,7 @@ fn run(
             base = None;
             c.finished = false;
         }
-        if c.paused {
+        if c.paused && !show_frame {
             base = None;
             s.wake.wait_for(&mut c, Duration::from_millis(200));
             continue;
@@ -584,7 +591,13 @@ fn run(
             }
         };
         let due = t0 + crate::hosting::seconds((o.log_time_ns - log0) as f64 * 1e-9 / rate);
-        if due > Instant::now() {
+        if c.paused {
+            // The frame a seek landed on, at once; nothing more until resumed.
+            base = None;
+            if kind == OutKind::State {
+                show_frame = false;
+            }
+        } else if due > Instant::now() {
             // Woken early by a control request: re-evaluate.
             pending = Some((o, key_index, kind));
             s.wake.wait_until(&mut c, due);

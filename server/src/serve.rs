@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 
 use crate::config::{PacingChoice, ServeConfig};
-use crate::http::{router, ApiState};
 use crate::hosting::{AtDuration, HostingSpec};
+use crate::http::{router, ApiState};
 use crate::registry::Registry;
 use crate::scheduler::{Pacing, Scheduler};
 
@@ -100,7 +100,7 @@ pub async fn run(
             let live = crate::foxglove_live::FoxgloveLive::start(session.clone(), addr, &config.server_id).await?;
             // One line that tests and scripts can wait for.
             println!("usmd foxglove ws://{}", live.addr);
-            Some(live)
+            Some(Arc::new(live))
         }
         None => None,
     };
@@ -111,6 +111,7 @@ pub async fn run(
         allowed_hosts: Arc::new(config.allowed_hosts.clone()),
         downloads: Arc::new(tokio::sync::Semaphore::new(limits.max_downloads)),
         live_pages: Arc::new(tokio::sync::Semaphore::new(limits.max_live_pages)),
+        foxglove: foxglove.clone(),
     });
     let timeout = crate::hosting::seconds(config.shutdown_timeout_s);
     let listener = crate::http::listener::BoundedListener::new(

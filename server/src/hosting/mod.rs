@@ -847,6 +847,8 @@ impl Hosted {
                 .and_then(|r| r.ended())
                 .or_else(|| self.recording_error.clone())
                 .unwrap_or_default(),
+            replay_start_s: 0.0,
+            replay_end_s: 0.0,
         }
     }
 }

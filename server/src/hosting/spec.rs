@@ -68,10 +68,16 @@ fn wrong_type(field: &str, want: &str, got: &Value) -> ScenarioError {
     ScenarioError::Parse { field: field.to_owned(), reason: format!("expected {want}, got {got}") }
 }
 
-fn choice<T>(field: &str, v: &Value, from_name: fn(&str) -> Option<T>, names: fn() -> String) -> Result<T, ScenarioError> {
+fn choice<T>(
+    field: &str,
+    v: &Value,
+    from_name: fn(&str) -> Option<T>,
+    names: fn() -> String,
+) -> Result<T, ScenarioError> {
     let name = v.as_str().ok_or_else(|| wrong_type(field, "a string", v))?;
-    from_name(name).ok_or_else(|| {
-        ScenarioError::Parse { field: field.to_owned(), reason: format!("unknown variant `{name}`, expected one of {}", names()) }
+    from_name(name).ok_or_else(|| ScenarioError::Parse {
+        field: field.to_owned(),
+        reason: format!("unknown variant `{name}`, expected one of {}", names()),
     })
 }
 

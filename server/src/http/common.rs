@@ -21,6 +21,8 @@ pub struct ApiState {
     pub downloads: Arc<tokio::sync::Semaphore>,
     /// Places for live pages (`Limits::max_live_pages`).
     pub live_pages: Arc<tokio::sync::Semaphore>,
+    /// Foxglove live, when `--foxglove` is on (for the replays' own Foxglove servers).
+    pub foxglove: Option<Arc<crate::foxglove_live::FoxgloveLive>>,
 }
 
 /// RFC 9457 problem details.

@@ -46,6 +46,9 @@ pub struct ReplayView {
     pub position_s: f64,
     pub finished: bool,
     pub keys: SimKeys,
+    /// With `usmd serve --foxglove`: the replay's own Foxglove WebSocket server, whose
+    /// playback control (play, pause, seek, speed) drives the replay.
+    pub foxglove: Option<String>,
 }
 
 pub(super) fn replay_view(r: &crate::replay::Replay) -> ReplayView {
@@ -62,7 +65,14 @@ pub(super) fn replay_view(r: &crate::replay::Replay) -> ReplayView {
         position_s: r.position_s(),
         finished: r.is_finished(),
         keys: SimKeys::of(&r.sim_id),
+        foxglove: None,
     }
+}
+
+/// The view with the replay's Foxglove server, if it has one now.
+fn with_foxglove(st: &ApiState, mut v: ReplayView) -> ReplayView {
+    v.foxglove = st.foxglove.as_ref().and_then(|f| f.replay_server_now(&v.id)).map(|a| format!("ws://{a}"));
+    v
 }
 
 /// Replay a recording over Zenoh (paced by its recorded simulation time, scaled by `rate`);
@@ -92,7 +102,13 @@ pub(super) async fn create_replay(State(st): State<ApiState>, body: Body) -> Res
     let reg = st.registry.clone();
     match tokio::task::spawn_blocking(move || reg.start_replay(&req.recording, opts)).await {
         Ok(Ok((id, _, _))) => match st.registry.replay_view(&id, replay_view) {
-            Some(v) => (StatusCode::CREATED, Json(v)).into_response(),
+            Some(mut v) => {
+                // Its Foxglove server is opened now, so that the answer can name it.
+                if let Some(f) = &st.foxglove {
+                    v.foxglove = f.replay_server(&id).await.map(|a| format!("ws://{a}"));
+                }
+                (StatusCode::CREATED, Json(v)).into_response()
+            }
             None => Problem::new(StatusCode::NOT_FOUND, format!("replay {id} ended")).into_response(),
         },
         Ok(Err(e)) => Problem::from(e).into_response(),
@@ -102,13 +118,13 @@ pub(super) async fn create_replay(State(st): State<ApiState>, body: Body) -> Res
 
 #[utoipa::path(get, path = "/v1/replays", responses((status = 200, body = Vec<ReplayView>)))]
 pub(super) async fn list_replays(State(st): State<ApiState>) -> Json<Vec<ReplayView>> {
-    Json(st.registry.replay_views(replay_view))
+    Json(st.registry.replay_views(replay_view).into_iter().map(|v| with_foxglove(&st, v)).collect())
 }
 
 #[utoipa::path(get, path = "/v1/replays/{id}", params(("id" = String, Path)), responses((status = 200, body = ReplayView), (status = 404, description = "no such replay")))]
 pub(super) async fn get_replay(State(st): State<ApiState>, Path(id): Path<String>) -> Response {
     match st.registry.replay_view(&id, replay_view) {
-        Some(v) => Json(v).into_response(),
+        Some(v) => Json(with_foxglove(&st, v)).into_response(),
         None => Problem::new(StatusCode::NOT_FOUND, format!("no replay {id:?}")).into_response(),
     }
 }

@@ -10,10 +10,10 @@
 use std::sync::Arc;
 
 use foxglove::messages as fg;
-use usm_proto::Message as _;
 use usm_core::kinematics::LinkFrames;
 use usm_core::model::Model;
 use usm_proto::v1;
+use usm_proto::Message as _;
 
 /// How often the links' scene entities are declared again [ns of simulated time].
 pub const SCENE_REDECLARE_NS: u64 = 1_000_000_000;

@@ -10,8 +10,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use parking_lot::Mutex;
 use crate::hosting::ClockMode;
+use parking_lot::Mutex;
 use usm_proto::v1;
 use usm_proto::Message;
 use zenoh::Wait;

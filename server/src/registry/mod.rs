@@ -25,7 +25,7 @@ pub use self::entry::{panics_caught, Entry, StepDone, COMMAND_LOCK_WAIT, LOCK_WA
 pub use self::error::RegistryError;
 use crate::config::Limits;
 use crate::hosting::clock::wall_ns;
-use crate::hosting::{HostingSpec, Hosted, StepOutput};
+use crate::hosting::{Hosted, HostingSpec, StepOutput};
 use crate::recording::{utc_stamp, Recorder, Recording, SessionFile, SessionInfo};
 use crate::scheduler::Scheduler;
 

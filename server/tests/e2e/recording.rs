@@ -946,6 +946,10 @@ struct FoxClient {
     ws: tungstenite::WebSocket<TcpStream>,
     /// topic -> (channel id, schema name)
     channels: std::collections::BTreeMap<String, (u64, String)>,
+    /// The server's `serverInfo`.
+    info: Option<serde_json::Value>,
+    /// Binary server messages other than message data (time, playback state).
+    other: Vec<Vec<u8>>,
 }
 
 impl FoxClient {
@@ -956,7 +960,7 @@ impl FoxClient {
         let mut req = format!("ws://{addr}/").into_client_request().unwrap();
         req.headers_mut().insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
         let (ws, _) = tungstenite::client(req, stream).unwrap();
-        Self { ws, channels: Default::default() }
+        Self { ws, channels: Default::default(), info: None, other: Vec::new() }
     }
 
     /// Read until `done` holds or the time is up; binary messages go to `on_data`
@@ -974,6 +978,7 @@ impl FoxClient {
                 Ws::Text(t) => {
                     let m: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
                     match m["op"].as_str() {
+                        Some("serverInfo") => self.info = Some(m),
                         Some("advertise") => {
                             for c in m["channels"].as_array().unwrap() {
                                 self.channels.insert(
@@ -995,15 +1000,47 @@ impl FoxClient {
                     let log_ns = u64::from_le_bytes(b[5..13].try_into().unwrap());
                     on_data(sub, log_ns, &b[13..]);
                 }
+                Ws::Binary(b) => self.other.push(b.to_vec()),
                 _ => {}
             }
         }
     }
 
+    /// Foxglove's playback control request (binary opcode 3).
+    fn playback(&mut self, play: bool, speed: f32, seek_ns: Option<u64>, request_id: &str) {
+        let mut b = vec![3u8, u8::from(!play)];
+        b.extend(speed.to_le_bytes());
+        b.push(u8::from(seek_ns.is_some()));
+        b.extend(seek_ns.unwrap_or(0).to_le_bytes());
+        b.extend(u32::try_from(request_id.len()).unwrap().to_le_bytes());
+        b.extend(request_id.as_bytes());
+        self.ws.send(tungstenite::Message::binary(b)).unwrap();
+    }
+
+    /// The playback states received (opcode 5): (status, current time, speed, did seek, request id).
+    fn playback_states(&self) -> Vec<(u8, u64, f32, bool, String)> {
+        self.other
+            .iter()
+            .filter(|b| b.first() == Some(&5) && b.len() >= 19)
+            .map(|b| {
+                let n = u32::from_le_bytes(b[15..19].try_into().unwrap()) as usize;
+                (
+                    b[1],
+                    u64::from_le_bytes(b[2..10].try_into().unwrap()),
+                    f32::from_le_bytes(b[10..14].try_into().unwrap()),
+                    b[14] != 0,
+                    String::from_utf8_lossy(&b[19..19 + n]).into_owned(),
+                )
+            })
+            .collect()
+    }
+
     fn subscribe(&mut self, subs: &[(u32, &str)]) {
         let list: Vec<serde_json::Value> =
             subs.iter().map(|(id, topic)| json!({"id": id, "channelId": self.channels[*topic].0})).collect();
-        self.ws.send(tungstenite::Message::text(json!({"op": "subscribe", "subscriptions": list}).to_string())).unwrap();
+        self.ws
+            .send(tungstenite::Message::text(json!({"op": "subscribe", "subscriptions": list}).to_string()))
+            .unwrap();
     }
 }
 
@@ -1023,19 +1060,28 @@ fn foxglove_live_serves_every_simulation_and_replay_and_a_stalled_client_slows_n
     let ids: Vec<String> = v["sims"].as_array().unwrap().iter().map(|s| s["id"].as_str().unwrap().to_owned()).collect();
     let (s, v) = server.request("POST", "/v1/replays", Some(r#"{"recording": "run.mcap", "loop": true}"#));
     assert_eq!(s, 201, "{v}");
-    let replay = v["sim_id"].as_str().or(v["id"].as_str()).unwrap().to_owned();
+    let replay = v["id"].as_str().unwrap().to_owned();
+    let replay_url = v["foxglove"].as_str().expect("the replay names its Foxglove server").to_owned();
     let replay_key = format!("usm/v1/sims/{replay}/foxglove/tf");
 
     // A client that subscribes to everything and never reads again.
     let mut stalled = FoxClient::connect(&fox);
-    stalled.read_until(T, |_, _, _| {}, |c| ids.iter().all(|id| c.channels.contains_key(&format!("usm/v1/sims/{id}/foxglove/tf"))));
+    stalled.read_until(
+        T,
+        |_, _, _| {},
+        |c| ids.iter().all(|id| c.channels.contains_key(&format!("usm/v1/sims/{id}/foxglove/tf"))),
+    );
     let all: Vec<(u32, String)> = stalled.channels.keys().enumerate().map(|(i, t)| (i as u32 + 1, t.clone())).collect();
     stalled.subscribe(&all.iter().map(|(i, t)| (*i, t.as_str())).collect::<Vec<_>>());
 
     let mut c = FoxClient::connect(&fox);
     let sim = &ids[0];
     let topic = |suffix: &str| format!("usm/v1/sims/{sim}/{suffix}");
-    c.read_until(T, |_, _, _| {}, |c| c.channels.contains_key(&topic("foxglove/tf")) && c.channels.contains_key(&replay_key));
+    c.read_until(
+        T,
+        |_, _, _| {},
+        |c| c.channels.contains_key(&topic("foxglove/tf")) && c.channels.contains_key(&replay_key),
+    );
     // The schemas of a recording.
     assert_eq!(c.channels[&topic("state")].1, "usm.v1.State");
     assert_eq!(c.channels[&topic("events")].1, "usm.v1.Event");
@@ -1093,6 +1139,37 @@ fn foxglove_live_serves_every_simulation_and_replay_and_a_stalled_client_slows_n
     std::thread::sleep(Duration::from_secs(1));
     let n = server.sim(sim)["step"].as_u64().unwrap() - before;
     assert!((80..=120).contains(&n), "{n} steps in 1 s");
+    // The replay's own Foxglove server: its timeline is the replay's, and Foxglove's playback
+    // control drives it.
+    let mut p = FoxClient::connect(replay_url.trim_start_matches("ws://"));
+    p.read_until(T, |_, _, _| {}, |c| c.info.is_some() && c.channels.contains_key(&replay_tf));
+    let info = p.info.clone().unwrap();
+    let caps: Vec<&str> = info["capabilities"].as_array().unwrap().iter().map(|c| c.as_str().unwrap()).collect();
+    assert!(caps.contains(&"playbackControl") && caps.contains(&"time"), "{info}");
+    assert!(info["dataEndTime"]["sec"].as_u64().unwrap() >= 4, "{info}");
+    let position = || server.request("GET", &format!("/v1/replays/{replay}"), None).1["position_s"].as_f64().unwrap();
+    // Pause, seeking to 2 s.
+    p.playback(false, 1.0, Some(2_000_000_000), "req-1");
+    p.read_until(T, |_, _, _| {}, |c| c.playback_states().iter().any(|s| s.4 == "req-1"));
+    let ps = p.playback_states().into_iter().find(|s| s.4 == "req-1").unwrap();
+    assert_eq!((ps.0, ps.3), (1, true), "paused, after a seek: {ps:?}");
+    assert!(eventually(T, || (1.9..=2.2).contains(&position())), "{}", position());
+    let held = position();
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(position(), held, "paused");
+    // Play at twice the speed: the replay runs on at 2x, and Foxglove is told the time.
+    p.other.clear();
+    p.playback(true, 2.0, None, "req-2");
+    p.read_until(T, |_, _, _| {}, |c| c.playback_states().iter().any(|s| s.4 == "req-2"));
+    let ps = p.playback_states().into_iter().find(|s| s.4 == "req-2").unwrap();
+    assert_eq!((ps.0, ps.2), (0, 2.0), "playing at 2x: {ps:?}");
+    let a = position();
+    std::thread::sleep(Duration::from_secs(1));
+    let moved = position() - a;
+    assert!((1.3..=2.7).contains(&moved), "{moved} s of the recording in 1 s at 2x");
+    p.read_until(Duration::from_secs(1), |_, _, _| {}, |_| false);
+    assert!(p.other.iter().any(|b| b.first() == Some(&2)), "time messages");
+
     // A deleted simulation's channels are withdrawn.
     let (s, _) = server.request("DELETE", &format!("/v1/sims/{sim}"), None);
     assert_eq!(s, 204);
