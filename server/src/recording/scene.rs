@@ -1,7 +1,14 @@
 //! The robot as Foxglove draws it, from a state: each link an entity in its own frame
 //! (`link_1` .. `link_n`), declared once and again every [`SCENE_REDECLARE_NS`] of simulated
 //! time (so that a player that seeks finds it soon), then per state only the frames'
-//! transforms (world -> each link) and the effector forces as arrows.
+//! transforms and the effector forces as arrows.
+//!
+//! The frames are a chain, as the robot is: `link_i`'s origin is the rear end of link i (its
+//! tail-side joint), x along the link. `link_1` (the tail) hangs from `world`; `link_{i+1}`
+//! from `link_i`, at (2 l_i, 0) (constant: where the joint is) and turned by the joint angle
+//! q_i = psi_{i+1} - psi_i. A state then costs four changing numbers for the tail and two (the
+//! joint's rotation) per joint, instead of four per link: what makes recordings small, since
+//! doubles do not compress. Link i's box sits at (l_i, 0) in its frame.
 //!
 //! Owns the drawing only: plain data in, encoded `foxglove.SceneUpdate` and
 //! `foxglove.FrameTransforms` out. A recording (`writer`) and the Foxglove live server
@@ -17,6 +24,11 @@ use usm_proto::Message as _;
 
 /// How often the links' scene entities are declared again [ns of simulated time].
 pub const SCENE_REDECLARE_NS: u64 = 1_000_000_000;
+/// The shortest interval between two drawings in a recording [ns of simulated time]: 25 per
+/// second of simulated time. Foxglove interpolates frame transforms between their times, so
+/// the picture is the same as at the publication rate, for half the bytes at 50 Hz; the
+/// states themselves are all recorded.
+pub const RECORDING_DRAW_PERIOD_NS: u64 = 40_000_000;
 
 /// The encoded messages of one state.
 #[derive(Debug, Default)]
@@ -34,25 +46,41 @@ pub struct SceneBuilder {
     frames: LinkFrames,
     /// Log time at which the links' entities were last declared.
     links_declared_ns: Option<u64>,
+    /// Draw at most once per this many ns of log time (0: every state).
+    min_period_ns: u64,
+    last_drawn_ns: Option<u64>,
 }
 
 impl SceneBuilder {
+    /// A builder that draws every state.
     pub fn new(model: Arc<Model>) -> Self {
+        Self::every(model, 0)
+    }
+
+    /// A builder that draws at most once per `min_period_ns` of log time.
+    pub fn every(model: Arc<Model>, min_period_ns: u64) -> Self {
         let n = model.link_count();
-        Self { model, frames: LinkFrames::with_links(n), links_declared_ns: None }
+        Self { model, frames: LinkFrames::with_links(n), links_declared_ns: None, min_period_ns, last_drawn_ns: None }
     }
 
     /// Declare the links again with the next state (a new viewer, a seek).
     pub fn redeclare(&mut self) {
         self.links_declared_ns = None;
+        self.last_drawn_ns = None;
     }
 
-    /// The messages of state `s` at log time `log_ns`; `None` for a state of another robot.
+    /// The messages of state `s` at log time `log_ns`; `None` for a state of another robot
+    /// or one too soon after the last drawn.
     pub fn draw(&mut self, s: &v1::State, log_ns: u64) -> Option<SceneMessages> {
         let n = self.model.link_count();
         if s.psi.len() != n {
             return None;
         }
+        // A jump back in time (a reset) draws at once.
+        if self.last_drawn_ns.is_some_and(|t| log_ns >= t && log_ns - t < self.min_period_ns) {
+            return None;
+        }
+        self.last_drawn_ns = Some(log_ns);
         let p = s.p_cm.map_or([0.0; 2], |v| [v.x, v.y]);
         let zeros = vec![0.0; n];
         self.frames.update(&self.model, &s.psi, p, &zeros, [0.0; 2]);
@@ -81,7 +109,7 @@ impl SceneBuilder {
                     id: link_frame(i),
                     frame_locked: true,
                     cubes: vec![fg::CubePrimitive {
-                        pose: Some(fg::Pose { position: Some(point(0.0, 0.0)), orientation: Some(yaw(0.0)) }),
+                        pose: Some(fg::Pose { position: Some(point(l, 0.0)), orientation: Some(yaw(0.0)) }),
                         size: Some(fg::Vector3 { x: 2.0 * l, y: 0.5 * l, z: 0.5 * l }),
                         color: Some(color),
                     }],
@@ -121,13 +149,21 @@ impl SceneBuilder {
         let scene = (!entities.is_empty()).then(|| fg::SceneUpdate { deletions: Vec::new(), entities }.encode_to_vec());
         let transforms = (0..n)
             .map(|i| {
-                let [x, y] = self.frames.position_m[i];
+                let (parent, translation, angle) = if i == 0 {
+                    let l = self.model.links[0].half_length_m;
+                    let [x, y] = self.frames.position_m[0];
+                    let psi = s.psi[0];
+                    ("world".to_owned(), point(x - l * psi.cos(), y - l * psi.sin()), psi)
+                } else {
+                    let l = self.model.links[i - 1].half_length_m;
+                    (link_frame(i - 1), point(2.0 * l, 0.0), s.psi[i] - s.psi[i - 1])
+                };
                 fg::FrameTransform {
                     timestamp: Some(stamp),
-                    parent_frame_id: "world".into(),
+                    parent_frame_id: parent,
                     child_frame_id: link_frame(i),
-                    translation: Some(point(x, y)),
-                    rotation: Some(yaw(s.psi[i])),
+                    translation: Some(translation),
+                    rotation: Some(yaw(angle)),
                 }
             })
             .collect();

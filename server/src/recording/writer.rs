@@ -2,9 +2,9 @@
 //!
 //! One file per simulation session. Channels: one per Zenoh key of the simulation (state,
 //! each command key, events) with protobuf encoding and the `usm.v1` FileDescriptorSet as
-//! schema, plus Foxglove's `foxglove.SceneUpdate` (a box per link in the link's frame,
-//! declared once a second of simulated time; an arrow per effector force with every state)
-//! and `foxglove.FrameTransforms` (world -> each link, every state), so that Foxglove shows
+//! schema, plus Foxglove's `foxglove.SceneUpdate` and `foxglove.FrameTransforms` (the robot as
+//! [`super::scene`] draws it: links declared once a second, per drawing the chain of link
+//! frames and the force arrows; drawn 25 times a second of simulated time), so that Foxglove shows
 //! the robot with no set-up. Log time = simulation time of the step; publish time = wall time.
 //! Metadata records carry the scenario and the server version.
 //!
@@ -176,7 +176,7 @@ impl SessionFile {
             channels,
             scene,
             tf,
-            scene_builder: SceneBuilder::new(model),
+            scene_builder: SceneBuilder::every(model, super::scene::RECORDING_DRAW_PERIOD_NS),
             sequence: 0,
             last_flush: Instant::now(),
             unflushed: false,

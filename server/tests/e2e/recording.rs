@@ -116,7 +116,10 @@ fn a_lockstep_direct_session_is_recorded_and_resimulated_bit_for_bit() {
     assert!(t[&format!("usm/v1/sims/{id}/state")] >= 45, "{t:?}");
     assert_eq!(t[&format!("usm/v1/sims/{id}/cmd/effectors")], 40, "{t:?}");
     assert_eq!(t[&format!("usm/v1/sims/{id}/cmd/joints")], 4, "{t:?}");
-    assert!(t[&format!("usm/v1/sims/{id}/foxglove/scene")] >= 45, "{t:?}");
+    // The robot is drawn 25 times a second of simulated time (Foxglove interpolates between):
+    // the 45 states of 10 ms each give at least 11 drawings.
+    let drawn = t[&format!("usm/v1/sims/{id}/foxglove/scene")];
+    assert!(drawn >= 11 && drawn == t[&format!("usm/v1/sims/{id}/foxglove/tf")], "{t:?}");
     assert!(
         t.contains_key(&format!("usm/v1/sims/{id}/cmd/wrench")) && t.contains_key(&format!("usm/v1/sims/{id}/events"))
     );
@@ -1107,7 +1110,13 @@ fn foxglove_live_serves_every_simulation_and_replay_and_a_stalled_client_slows_n
             }
             3 => {
                 let s = fg::SceneUpdate::decode(payload).unwrap();
-                links_declared += s.entities.iter().filter(|e| !e.cubes.is_empty()).count();
+                for e in s.entities.iter().filter(|e| !e.cubes.is_empty()) {
+                    // Each box in its link's frame, its centre half a link ahead of the frame's origin.
+                    assert_eq!(e.frame_id, e.id);
+                    let at = e.cubes[0].pose.unwrap().position.unwrap();
+                    assert!((at.x - 0.07).abs() < 1e-12 && at.y == 0.0, "{at:?}");
+                    links_declared += 1;
+                }
             }
             4 => replay_tfs += 1,
             _ => panic!("subscription {sub}"),
@@ -1121,15 +1130,43 @@ fn foxglove_live_serves_every_simulation_and_replay_and_a_stalled_client_slows_n
     assert!(replay_tfs > 30, "{replay_tfs} transforms of the replay");
     // A new viewer has the 16 links declared at once (then once a second).
     assert!(links_declared >= 16, "{links_declared} link entities");
-    // Each link's frame turns with that link's angle in the state of the same time.
+    // The frames are a chain (tail from world, each link from the one behind it): composed,
+    // each link's box centre and heading are those of the state of the same time, computed
+    // here another way (equal links: the centres from the CM and the angles, eq. 2-3).
+    let l = 0.07; // paper case 1: links 0.14 m long
     let mut matched = 0;
     for (t, s) in &states {
         let Some(f) = transforms.get(t) else { continue };
-        assert_eq!(f.transforms.len(), s.psi.len());
-        for (i, (tr, psi)) in f.transforms.iter().zip(&s.psi).enumerate() {
+        let n = s.psi.len();
+        assert_eq!(f.transforms.len(), n);
+        let e = |a: f64| [a.cos(), a.sin()];
+        let mut offsets = vec![[0.0f64; 2]; n];
+        for i in 1..n {
+            let (a, b) = (e(s.psi[i - 1]), e(s.psi[i]));
+            offsets[i] = [offsets[i - 1][0] + l * (a[0] + b[0]), offsets[i - 1][1] + l * (a[1] + b[1])];
+        }
+        let p = s.p_cm.unwrap();
+        let mean = |k: usize| offsets.iter().map(|o| o[k]).sum::<f64>() / n as f64;
+        let centre = |i: usize| [p.x - mean(0) + offsets[i][0], p.y - mean(1) + offsets[i][1]];
+        // Compose world -> link_i.
+        let (mut origin, mut heading) = ([0.0f64; 2], 0.0f64);
+        for (i, tr) in f.transforms.iter().enumerate() {
             assert_eq!(tr.child_frame_id, format!("link_{}", i + 1));
-            let q = tr.rotation.unwrap();
-            assert!((q.z - (psi / 2.0).sin()).abs() < 1e-12 && (q.w - (psi / 2.0).cos()).abs() < 1e-12);
+            let want_parent = if i == 0 { "world".to_owned() } else { format!("link_{i}") };
+            assert_eq!(tr.parent_frame_id, want_parent);
+            let (d, q) = (tr.translation.unwrap(), tr.rotation.unwrap());
+            let (c, sn) = (heading.cos(), heading.sin());
+            origin = [origin[0] + c * d.x - sn * d.y, origin[1] + sn * d.x + c * d.y];
+            heading += 2.0 * q.z.atan2(q.w);
+            let box_centre = [origin[0] + l * heading.cos(), origin[1] + l * heading.sin()];
+            let want = centre(i);
+            assert!(
+                (box_centre[0] - want[0]).abs() < 1e-9 && (box_centre[1] - want[1]).abs() < 1e-9,
+                "link {}: {box_centre:?} vs {want:?}",
+                i + 1
+            );
+            let dpsi = (heading - s.psi[i]).sin().abs();
+            assert!(dpsi < 1e-9, "link {} heading {heading} vs psi {}", i + 1, s.psi[i]);
         }
         matched += 1;
     }
