@@ -131,15 +131,15 @@ pub struct Hosted {
     steps_pending: u64,
     /// Estimated wall time of one step [s], for the server's load budget: a probe when the
     /// simulation was admitted, then what its worker measures (see [`Hosted::note_step_cost`]).
-    pub step_cost_s: f64,
+    step_cost_s: f64,
     /// The step times of the current measurement window [s].
     cost_window: Vec<f64>,
     /// Test failpoint (`USMD_FAILPOINTS`): the step from this step number on panics, as a bug
     /// in the step would, so that the tests can show that a panic faults only its simulation.
-    pub panic_at_step: Option<u64>,
+    panic_at_step: Option<u64>,
     /// Test failpoint: the step from this step number does not return for a while (once;
     /// the scheduler makes it wait, see [`Hosted::take_hang`]).
-    pub hang_at_step: Option<u64>,
+    hang_at_step: Option<u64>,
     /// The open recording, if any.
     recording: Option<Box<dyn RecordSink>>,
     /// The clocks this simulation reads.
@@ -234,6 +234,24 @@ impl Hosted {
         let mut h = Self::new(id, scenario, spec)?;
         h.driven = true;
         Ok(h)
+    }
+
+    /// Arm the test failpoints (`USMD_FAILPOINTS`): a step panics from step `panic_at` on,
+    /// and the step `hang_at` does not return for a while.
+    pub fn arm_failpoints(&mut self, panic_at: Option<u64>, hang_at: Option<u64>) {
+        self.panic_at_step = panic_at;
+        self.hang_at_step = hang_at;
+    }
+
+    /// Set the estimate of one step's wall time [s] before any is measured (the admission's
+    /// probe); the worker's measurements replace it ([`Hosted::note_step_cost`]).
+    pub fn estimate_step_cost(&mut self, seconds: f64) {
+        self.step_cost_s = if seconds.is_finite() && seconds >= 0.0 { seconds } else { 0.0 };
+    }
+
+    /// The estimated wall time of one step [s].
+    pub fn step_cost_s(&self) -> f64 {
+        self.step_cost_s
     }
 
     /// The wall clock as the wire's signed nanoseconds.
@@ -951,7 +969,7 @@ mod tests {
     #[test]
     fn the_step_cost_ignores_preempted_steps() {
         let mut h = hosted("server", "realtime");
-        h.step_cost_s = 1.0; // the probe's guess
+        h.estimate_step_cost(1.0); // the probe's guess
         for k in 0..COST_WINDOW {
             // 10 us steps, one of them preempted for 5 ms.
             h.note_step_cost(if k == 7 { 5e-3 } else { 10e-6 });

@@ -148,12 +148,11 @@ impl StepQuery {
                 .field("steps")
                 .into_response()
         };
-        let x: f64 = text.trim().parse().map_err(|_| bad())?;
-        if x.fract() != 0.0 || !(0.0..=f64::from(u32::MAX)).contains(&x) {
-            return Err(bad());
-        }
-        // Whole and within u32 (checked above): the cast is exact.
-        Ok(Some(x as u32))
+        // The core's rule for counts in JSON (`3` or `3.0`, within u32), on the query's text.
+        let mut de = serde_json::Deserializer::from_str(text.trim());
+        let steps = usm_core::scenario::whole::u32(&mut de).map_err(|_| bad())?;
+        de.end().map_err(|_| bad())?;
+        Ok(Some(steps))
     }
 }
 
@@ -331,5 +330,18 @@ mod tests {
             assert!(listed.contains(&k.as_str()), "{k} missing");
         }
         assert_eq!(listed.len(), Topic::ALL.len() + 3);
+    }
+
+    /// `?steps=` follows the core's rule for counts: whole, `3` or `3.0`, within u32.
+    #[test]
+    fn step_counts_are_whole_numbers_as_in_scenarios() {
+        let q = |t: &str| StepQuery { steps: Some(t.to_owned()) }.steps().ok().flatten();
+        assert_eq!(q("3"), Some(3));
+        assert_eq!(q(" 3.0 "), Some(3));
+        assert_eq!(q("4294967295"), Some(u32::MAX));
+        for bad in ["2.5", "-1", "4294967296", "abc", "1e400", "NaN", "3 4", ""] {
+            assert_eq!(q(bad), None, "{bad:?}");
+        }
+        assert_eq!(StepQuery { steps: None }.steps().ok(), Some(None));
     }
 }

@@ -281,9 +281,11 @@ impl Registry {
         let id = format!("{}-{n}", self.server_id);
         let record = spec.record;
         let mut hosted = Hosted::new(id.clone(), scenario, spec)?;
-        hosted.panic_at_step = self.failpoints.step_panic_of(&hosted.scenario.name);
-        hosted.hang_at_step = self.failpoints.step_hang_of(&hosted.scenario.name);
-        hosted.step_cost_s = probe_step_cost(&hosted);
+        let name = &hosted.scenario.name;
+        let (panic_at, hang_at) = (self.failpoints.step_panic_of(name), self.failpoints.step_hang_of(name));
+        hosted.arm_failpoints(panic_at, hang_at);
+        let probed = probe_step_cost(&hosted);
+        hosted.estimate_step_cost(probed);
         let worker = self.pick_worker();
         self.admit(hosted.load_cores(), 0.0, "rates.step_hz", worker)?;
         if let Some(max) = l.max_message_bytes {
