@@ -32,13 +32,13 @@ use usm_proto::vocab::{Topic, SCENE_SUFFIX, TF_SUFFIX};
 use usm_proto::Message as _;
 use zenoh::Wait as _;
 
-use crate::keys;
 use crate::recording::scene::SceneBuilder;
+use crate::{directory, keys};
 
 /// Messages a Foxglove client may be behind before the oldest are dropped.
 pub const BACKLOG: usize = 1024;
 /// Most robots shown at once (this server's, its peers' and replays together).
-pub const MAX_ROBOTS: usize = 1024;
+pub const MAX_ROBOTS: usize = directory::MAX_SIMS;
 /// Most replays with a Foxglove server of their own at once.
 pub const MAX_REPLAY_SERVERS: usize = 32;
 /// How often the bus is asked which simulations exist.
@@ -341,7 +341,7 @@ impl FoxgloveLive {
         if let Some(r) = self.replays.lock().get(sim_id) {
             return Some(r.addr);
         }
-        let info = info_of(&self.session, sim_id).await?;
+        let info = directory::info_of(&self.session, sim_id).await?;
         open_replay(&self.session, &self.replays, self.addr.ip(), &info).await
     }
 
@@ -375,43 +375,6 @@ impl Drop for FoxgloveLive {
             drop(h.stop());
         }
     }
-}
-
-/// The ids of the simulations alive on the bus (their liveliness tokens).
-async fn alive(session: &zenoh::Session) -> Option<Vec<String>> {
-    let prefix = format!("{}/sims/", keys::ROOT);
-    let replies = match session.liveliness().get(format!("{prefix}*")).timeout(Duration::from_secs(2)).await {
-        Ok(r) => r,
-        Err(e) => {
-            tracing::warn!("foxglove live: asking which simulations are alive: {e}");
-            return None;
-        }
-    };
-    let mut ids = Vec::new();
-    while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result() {
-            if let Some(id) = sample.key_expr().as_str().strip_prefix(&prefix) {
-                ids.push(id.to_owned());
-            }
-        }
-        if ids.len() > MAX_ROBOTS {
-            break;
-        }
-    }
-    Some(ids)
-}
-
-/// One simulation's info (queryables answer only their own key, never a wildcard).
-async fn info_of(session: &zenoh::Session, sim_id: &str) -> Option<v1::SimInfo> {
-    let replies = session.get(keys::info(sim_id)).timeout(Duration::from_secs(2)).await.ok()?;
-    while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result() {
-            if let Ok(info) = v1::SimInfo::decode(&*sample.payload().to_bytes()) {
-                return Some(info);
-            }
-        }
-    }
-    None
 }
 
 /// What discovery keeps up to date.
@@ -466,7 +429,10 @@ async fn open_replay(
 /// of its own for each replay.
 async fn discover(f: Follow) {
     loop {
-        if let Some(ids) = alive(&f.session).await {
+        let ids = directory::alive(&f.session)
+            .await
+            .map_err(|e| tracing::warn!("foxglove live: asking which simulations are alive: {e}"));
+        if let Ok(ids) = ids {
             let new: Vec<String> = {
                 let map = f.robots.lock();
                 for (id, r) in map.iter() {
@@ -480,7 +446,7 @@ async fn discover(f: Follow) {
                 if f.robots.lock().len() >= MAX_ROBOTS {
                     break;
                 }
-                let Some(info) = info_of(&f.session, &id).await else { continue };
+                let Some(info) = directory::info_of(&f.session, &id).await else { continue };
                 match robot(&f.ctx, &info) {
                     Some(r) => {
                         f.robots.lock().insert(id.clone(), Arc::new(r));

@@ -8,6 +8,7 @@
 pub mod batch;
 pub mod bus;
 pub mod config;
+pub mod directory;
 pub mod foxglove_live;
 pub mod hosting;
 pub mod http;

@@ -112,6 +112,7 @@ pub async fn run(
         downloads: Arc::new(tokio::sync::Semaphore::new(limits.max_downloads)),
         live_pages: Arc::new(tokio::sync::Semaphore::new(limits.max_live_pages)),
         foxglove: foxglove.clone(),
+        peers: Arc::default(),
     });
     let timeout = crate::hosting::seconds(config.shutdown_timeout_s);
     let listener = crate::http::listener::BoundedListener::new(

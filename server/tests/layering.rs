@@ -160,6 +160,7 @@ fn no_room_of_the_server_imports_in_a_cycle() {
     // The rooms' order as ARCHITECTURE.md draws it: lower rooms never use higher ones.
     let order = [
         "threads",
+        "directory",
         "hosting",
         "recording",
         "scheduler",

@@ -13,6 +13,7 @@ const app = {
   views: new Map(), // sim id -> view
   ws: null,
   sims: [],
+  peers: new Map(), // sim id -> a connected server's simulation
 };
 
 function say(text) {
@@ -85,6 +86,38 @@ async function refreshSims() {
     body.appendChild(tr);
     const view = app.views.get(s.id);
     if (view) view.summary = s;
+  }
+}
+
+// The simulations of the servers this one is connected to over Zenoh: watchable here, but
+// controlled on their own servers (REST is each server's own).
+async function refreshPeers() {
+  let v;
+  try { v = await api("GET", "/v1/peers/sims"); } catch (e) { return; }
+  app.peers = new Map(v.sims.map((s) => [s.id, s]));
+  $("#peers-section").hidden = v.sims.length === 0;
+  const body = $("#peers tbody");
+  body.textContent = "";
+  for (const s of v.sims) {
+    const tr = document.createElement("tr");
+    tr.dataset.sim = s.id;
+    cell(tr, "").appendChild(watchBox(s.id));
+    cell(tr, s.name).title = s.id;
+    cell(tr, s.server_id || "replay");
+    cell(tr, s.status, "status-" + s.status);
+    cell(tr, `${s.recent_real_time_factor.toFixed(2)} / ${s.real_time_factor}`);
+    cell(tr, String(s.late_steps));
+    cell(tr, s.recording ? "\u25cf" : "").title = s.recording || "";
+    body.appendChild(tr);
+    const view = app.views.get(s.id);
+    if (view) markRemote(view, s);
+  }
+}
+
+function markRemote(view, s) {
+  for (const b of view.el.querySelectorAll(".controls button, .controls input")) {
+    b.disabled = true;
+    b.title = `on server ${s.server_id || "(a replay)"}: control it there`;
   }
 }
 
@@ -455,9 +488,11 @@ function start() {
   for (const id of app.watched) app.views.set(id, makeView(id));
   $("#hint").hidden = app.views.size > 0;
   refreshSims();
+  refreshPeers();
   refreshRecordings();
   refreshReplays();
   setInterval(refreshSims, 1000);
+  setInterval(refreshPeers, 2000);
   setInterval(refreshRecordings, 5000);
   setInterval(refreshReplays, 2000);
   setInterval(sendWatch, KEEPALIVE_MS);

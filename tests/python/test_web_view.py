@@ -1,8 +1,8 @@
 """The live view in a real browser: headless Chromium (Debian's `chromium` and
 `chromium-driver`, driven through Selenium's WebDriver) opens the page of a real
 `usmd serve --demo`, sees the simulations, watches one and sees its canvas draw the robot,
-pauses it with a click (the REST status confirms it), creates one from a file, and writes a
-screenshot (target/web-view.png). Skipped, saying so, where Chromium is not installed
+pauses it with a click (the REST status confirms it), creates one from a file, lists and
+draws a connected server's simulation, and writes a screenshot (target/web-view.png). Skipped, saying so, where Chromium is not installed
 (`.ci/run` installs it and sets USM_REQUIRE_BROWSER, so that there it fails instead)."""
 
 import json
@@ -134,6 +134,22 @@ def test_the_page_shows_steers_and_creates_simulations(tmp_path, browser):
         created = [s for s in rest(server, "/v1/sims")["sims"] if s["id"] not in {x["id"] for x in listed}]
         assert created and created[0]["name"] == "paper-case-3", created
         until("its view", lambda: browser.find_elements(By.CSS_SELECTOR, f'article[data-sim="{created[0]["id"]}"]'))
+
+        # A connected server's simulation is listed apart, watchable here, controlled there.
+        peer = Server(tmp_path / "peer", ("--zenoh-connect", server.zenoh, "--server-id", "peer"))
+        try:
+            remote = peer.create(json.loads((ROOT / "scenarios" / "paper-case-2.json").read_text()))["id"]
+            row = until("the peer's simulation in the list", lambda: browser.find_elements(
+                By.CSS_SELECTOR, f'#peers tbody tr[data-sim="{remote}"]'))
+            cells = [td.text for td in row[0].find_elements(By.TAG_NAME, "td")]
+            assert cells[1:3] == ["paper-case-2", "peer"], cells
+            browser.find_element(By.CSS_SELECTOR, f'#peers input[data-sim="{remote}"]').click()
+            until("the peer's robot drawn", lambda: (lambda v: v if v and v[0] > 20 and v[1] > 50 else None)(
+                browser.execute_script(COUNT_COLOURS, f"top-{remote}")))
+            pause = browser.find_element(By.CSS_SELECTOR, f'article[data-sim="{remote}"] button[data-action="pause"]')
+            until("its controls disabled", lambda: not pause.is_enabled())
+        finally:
+            peer.stop(15)
 
         # No script errors on the page.
         severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]

@@ -23,6 +23,8 @@ pub struct ApiState {
     pub live_pages: Arc<tokio::sync::Semaphore>,
     /// Foxglove live, when `--foxglove` is on (for the replays' own Foxglove servers).
     pub foxglove: Option<Arc<crate::foxglove_live::FoxgloveLive>>,
+    /// The last lookup of the connected servers' simulations.
+    pub peers: Arc<super::peers::PeersCache>,
 }
 
 /// RFC 9457 problem details.

@@ -9,7 +9,7 @@ use serde_json::{json, Value};
 use utoipa::OpenApi;
 
 use super::common::{ApiState, Problem};
-use super::{meta, recordings, replays, sims, web};
+use super::{meta, peers, recordings, replays, sims, web};
 use crate::config::Limits;
 
 #[derive(OpenApi)]
@@ -37,7 +37,8 @@ use crate::config::Limits;
         replays::delete_replay,
         replays::control_replay,
         web::list_scenarios,
-        web::get_scenario
+        web::get_scenario,
+        peers::list_peer_sims
     ),
     components(schemas(
         Problem,
@@ -53,7 +54,9 @@ use crate::config::Limits;
         replays::ReplayView,
         replays::ReplayControl,
         replays::ReplayAction,
-        web::ShippedScenario
+        web::ShippedScenario,
+        peers::PeerSimList,
+        peers::PeerSimView
     ))
 )]
 #[derive(Debug)]

@@ -4,11 +4,13 @@
 //!
 //! - [`common`]: state, problem details, bodies; [`guard`]: host, origin, token, size.
 //! - [`sims`], [`recordings`], [`replays`]: the resources; [`meta`]: health, metrics.
-//! - [`live`]: the WebSocket of live states; [`web`]: the page served at `/`.
+//! - [`live`]: the WebSocket of live states; [`web`]: the page served at `/`; [`peers`]: the
+//!   connected servers' simulations, for the page.
 //! - [`doc`]: the OpenAPI document; [`listener`]: the bounded HTTP listener.
 //!
 //! Owns nothing but the mapping of HTTP onto registry operations: no simulation state, no
-//! Zenoh, no files except streaming a recording out.
+//! files except streaming a recording out, and no Zenoh except the lookups of the bus in
+//! `crate::directory` (peers) and a simulation's `info` (live).
 
 use axum::routing::{get, post};
 use axum::Router;
@@ -19,6 +21,7 @@ pub mod guard;
 pub mod listener;
 pub mod live;
 pub mod meta;
+pub mod peers;
 pub mod recordings;
 pub mod replays;
 pub mod sims;
@@ -45,6 +48,7 @@ pub fn router(state: ApiState) -> Router {
         .route("/v1/replays", post(replays::create_replay).get(replays::list_replays))
         .route("/v1/replays/{id}", get(replays::get_replay).delete(replays::delete_replay))
         .route("/v1/replays/{id}/control", post(replays::control_replay))
+        .route("/v1/peers/sims", get(peers::list_peer_sims))
         .route("/v1/openapi.json", get(doc::openapi))
         .route("/v1/live", get(live::live))
         .route("/v1/scenarios", get(web::list_scenarios))

@@ -366,6 +366,17 @@ fn two_connected_servers(ids: (&str, &str), extra: &[&str], client: impl Fn(&[&s
         names.contains(&format!("usm/v1/servers/{}", ids.0)) && names.contains(&format!("usm/v1/servers/{}", ids.1)),
         "{names:?}"
     );
+    // Each server lists the other's simulation (not its own) for the web page.
+    for (server, own, theirs, their_server) in [(&a, &ia, &ib, ids.1), (&b, &ib, &ia, ids.0)] {
+        let (s, v) = server.request("GET", "/v1/peers/sims", None);
+        assert_eq!(s, 200, "{v}");
+        let sims = v["sims"].as_array().unwrap();
+        assert!(sims.iter().all(|x| x["id"] != own.as_str()), "{v}");
+        let peer = sims.iter().find(|x| x["id"] == theirs.as_str()).unwrap_or_else(|| panic!("{theirs} in {v}"));
+        assert_eq!(peer["server_id"], their_server);
+        assert_eq!(peer["status"], "running");
+        assert!(peer["time_s"].as_f64().unwrap() > 0.0, "{peer}");
+    }
 }
 
 #[test]
