@@ -2,11 +2,13 @@
 //! tokens), this server's and its peers', and their `info`. Used by Foxglove live and by the
 //! REST list of the peers' simulations (what the web page shows of connected servers).
 //!
-//! Owns these lookups only: plain Zenoh queries, each bounded in time and in count; no
-//! state, nothing of the registry. Queryables answer only their own key, never a wildcard,
+//! Owns these lookups only: plain Zenoh queries, each bounded in time and in count, and a
+//! cache of a lookup's result for callers that share one; nothing of the registry. Queryables answer only their own key, never a wildcard,
 //! so a simulation's info is asked for by its own key.
 
-use std::time::Duration;
+use std::future::Future;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use usm_proto::v1;
 use usm_proto::Message as _;
@@ -67,4 +69,30 @@ pub async fn infos(session: &zenoh::Session, ids: Vec<String>) -> Vec<v1::SimInf
     }
     out.sort_by(|a, b| a.sim_id.cmp(&b.sim_id));
     out
+}
+
+/// The last result of a lookup, shared by its callers: at most one lookup of the bus per
+/// `fresh` however many ask (the others wait for it, or take the last one).
+#[derive(Debug, Default)]
+pub struct Cache {
+    last: tokio::sync::Mutex<Option<(Instant, Arc<Vec<v1::SimInfo>>)>>,
+}
+
+impl Cache {
+    /// The last result if younger than `fresh`, else `lookup`'s.
+    pub async fn get<F, Fut>(&self, fresh: Duration, lookup: F) -> Arc<Vec<v1::SimInfo>>
+    where
+        F: FnOnce() -> Fut,
+        Fut: Future<Output = Vec<v1::SimInfo>>,
+    {
+        let mut last = self.last.lock().await;
+        if let Some((at, infos)) = &*last {
+            if at.elapsed() < fresh {
+                return Arc::clone(infos);
+            }
+        }
+        let infos = Arc::new(lookup().await);
+        *last = Some((Instant::now(), Arc::clone(&infos)));
+        infos
+    }
 }

@@ -24,7 +24,7 @@ pub struct ApiState {
     /// Foxglove live, when `--foxglove` is on (for the replays' own Foxglove servers).
     pub foxglove: Option<Arc<crate::foxglove_live::FoxgloveLive>>,
     /// The last lookup of the connected servers' simulations.
-    pub peers: Arc<super::peers::PeersCache>,
+    pub peers: Arc<crate::directory::Cache>,
 }
 
 /// RFC 9457 problem details.

@@ -1,12 +1,11 @@
 //! `/v1/peers/sims`: the simulations and replays of the servers this one is connected to over
 //! Zenoh (what the web page lists beside this server's own), as their `info` says.
 //!
-//! Owns the list's view and its cache: one lookup of the bus ([`crate::directory`]) a
-//! second at most, shared by every caller, so that many pages polling cost the bus one
+//! Owns the list's view: one lookup of the bus ([`crate::directory`], its cache in the API's
+//! state) a second at most, shared by every caller, so that many pages polling cost the bus one
 //! lookup. Read-only: the peers' simulations are controlled on their own servers.
 
-use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use axum::extract::State;
 use axum::Json;
@@ -44,12 +43,6 @@ pub struct PeerSimList {
     pub sims: Vec<PeerSimView>,
 }
 
-/// The last lookup, shared.
-#[derive(Debug, Default)]
-pub struct PeersCache {
-    last: tokio::sync::Mutex<Option<(Instant, Arc<Vec<PeerSimView>>)>>,
-}
-
 fn peer_view(i: &usm_proto::v1::SimInfo) -> PeerSimView {
     PeerSimView {
         id: i.sim_id.clone(),
@@ -71,20 +64,17 @@ fn peer_view(i: &usm_proto::v1::SimInfo) -> PeerSimView {
 #[utoipa::path(get, path = "/v1/peers/sims", responses((status = 200, body = PeerSimList)))]
 pub(super) async fn list_peer_sims(State(st): State<ApiState>) -> Json<PeerSimList> {
     let reg = &st.registry;
-    let mut last = st.peers.last.lock().await;
-    let sims = match &*last {
-        Some((at, sims)) if at.elapsed() < FRESH => sims.clone(),
-        _ => {
+    let infos = st
+        .peers
+        .get(FRESH, || async {
             let ids = crate::directory::alive(&reg.session).await.unwrap_or_default();
             // Not this server's own simulations and replays.
             let theirs: Vec<String> =
                 ids.into_iter().filter(|id| reg.get(id).is_none() && reg.replay_view(id, |_| ()).is_none()).collect();
-            let infos = crate::directory::infos(&reg.session, theirs).await;
-            let sims = Arc::new(infos.iter().filter(|i| i.server_id != reg.server_id).map(peer_view).collect());
-            *last = Some((Instant::now(), Arc::clone(&sims)));
-            sims
-        }
-    };
-    drop(last);
-    Json(PeerSimList { server_id: reg.server_id.clone(), sims: (*sims).clone() })
+            let mut infos = crate::directory::infos(&reg.session, theirs).await;
+            infos.retain(|i| i.server_id != reg.server_id);
+            infos
+        })
+        .await;
+    Json(PeerSimList { server_id: reg.server_id.clone(), sims: infos.iter().map(peer_view).collect() })
 }
