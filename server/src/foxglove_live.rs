@@ -20,6 +20,7 @@
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -60,10 +61,15 @@ struct Robot {
     events: Arc<RawChannel>,
     scene: Arc<RawChannel>,
     tf: Arc<RawChannel>,
-    builder: Mutex<SceneBuilder>,
+    drawing: Mutex<Drawing>,
+    /// Discovery rounds in a row that did not see it.
+    missed: AtomicU32,
+}
+
+struct Drawing {
+    builder: SceneBuilder,
     /// Whether the scene had a subscriber at the last state (a new one gets the links declared).
-    scene_watched: Mutex<bool>,
-    missed: Mutex<u32>,
+    watched: bool,
 }
 
 impl Robot {
@@ -76,9 +82,9 @@ impl Robot {
     /// Relay a state (decoded and drawn only for subscribers; `decode` for its log time).
     fn on_state(&self, payload: &[u8], decode: bool) -> Option<u64> {
         let watched = self.scene.has_sinks() || self.tf.has_sinks();
-        if !watched && !self.state.has_sinks() {
-            *self.scene_watched.lock() = false;
-            if !decode {
+        if !watched {
+            self.drawing.lock().watched = false;
+            if !decode && !self.state.has_sinks() {
                 return None;
             }
         }
@@ -87,23 +93,17 @@ impl Robot {
         if self.state.has_sinks() {
             self.state.log_with_meta(payload, PartialMetadata::with_log_time(log_ns));
         }
-        if !watched {
-            *self.scene_watched.lock() = false;
-            return Some(log_ns);
-        }
-        let mut b = self.builder.lock();
-        {
-            let mut was = self.scene_watched.lock();
-            if !*was {
-                b.redeclare();
-                *was = true;
+        if watched {
+            let mut d = self.drawing.lock();
+            if !std::mem::replace(&mut d.watched, true) {
+                d.builder.redeclare();
             }
-        }
-        if let Some(m) = b.draw(&s, log_ns) {
-            if let Some(scene) = &m.scene {
-                self.scene.log_with_meta(scene, PartialMetadata::with_log_time(log_ns));
+            if let Some(m) = d.builder.draw(&s, log_ns) {
+                if let Some(scene) = &m.scene {
+                    self.scene.log_with_meta(scene, PartialMetadata::with_log_time(log_ns));
+                }
+                self.tf.log_with_meta(&m.tf, PartialMetadata::with_log_time(log_ns));
             }
-            self.tf.log_with_meta(&m.tf, PartialMetadata::with_log_time(log_ns));
         }
         Some(log_ns)
     }
@@ -225,7 +225,6 @@ pub struct FoxgloveLive {
     pub addr: SocketAddr,
     handle: Mutex<Option<foxglove::WebSocketServerHandle>>,
     discovery: tokio::task::JoinHandle<()>,
-    robots: Robots,
     replays: ReplayServers,
     session: zenoh::Session,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
@@ -259,9 +258,11 @@ fn robot(ctx: &Arc<Context>, info: &v1::SimInfo) -> Option<Robot> {
         events: channel(ctx, Topic::Events.key(&info.sim_id), Some(usm_schema(Topic::Events)))?,
         scene: channel(ctx, format!("{root}/{SCENE_SUFFIX}"), foxglove::messages::SceneUpdate::get_schema())?,
         tf: channel(ctx, format!("{root}/{TF_SUFFIX}"), foxglove::messages::FrameTransforms::get_schema())?,
-        builder: Mutex::new(SceneBuilder::new(Arc::new(usm_core::model::Model::from_scenario(&scenario)))),
-        scene_watched: Mutex::new(false),
-        missed: Mutex::new(0),
+        drawing: Mutex::new(Drawing {
+            builder: SceneBuilder::new(Arc::new(usm_core::model::Model::from_scenario(&scenario))),
+            watched: false,
+        }),
+        missed: AtomicU32::new(0),
     })
 }
 
@@ -313,26 +314,10 @@ impl FoxgloveLive {
                 .map_err(bus)?;
             subscribers.push(sub);
         }
-        let follow =
-            Follow { session: session.clone(), ctx, robots: robots.clone(), replays: replays.clone(), host: addr.ip() };
+        let follow = Follow { session: session.clone(), ctx, robots, replays: replays.clone(), host: addr.ip() };
         let discovery = tokio::spawn(discover(follow));
         tracing::info!(%addr, "foxglove live: ws://{addr}");
-        Ok(Self {
-            addr,
-            handle: Mutex::new(Some(handle)),
-            discovery,
-            robots,
-            replays,
-            session,
-            _subscribers: subscribers,
-        })
-    }
-
-    /// Ids of the simulations shown now.
-    pub fn robots(&self) -> Vec<String> {
-        let mut ids: Vec<String> = self.robots.lock().keys().cloned().collect();
-        ids.sort();
-        ids
+        Ok(Self { addr, handle: Mutex::new(Some(handle)), discovery, replays, session, _subscribers: subscribers })
     }
 
     /// The address of a replay's own Foxglove server (with playback control), opening it
@@ -436,17 +421,20 @@ async fn discover(f: Follow) {
             let new: Vec<String> = {
                 let map = f.robots.lock();
                 for (id, r) in map.iter() {
-                    let mut missed = r.missed.lock();
-                    *missed = if ids.contains(id) { 0 } else { *missed + 1 };
+                    // `alive` returns the ids sorted.
+                    if ids.binary_search(id).is_ok() {
+                        r.missed.store(0, Ordering::Relaxed);
+                    } else {
+                        r.missed.fetch_add(1, Ordering::Relaxed);
+                    }
                 }
                 ids.iter().filter(|id| !map.contains_key(*id)).cloned().collect()
             };
             tracing::debug!(alive = ids.len(), new = new.len(), "foxglove live: simulations on the bus");
-            for id in new {
-                if f.robots.lock().len() >= MAX_ROBOTS {
-                    break;
-                }
-                let Some(info) = directory::info_of(&f.session, &id).await else { continue };
+            let room = MAX_ROBOTS.saturating_sub(f.robots.lock().len());
+            // Asked all at once: a peer that does not answer costs one timeout, not one each.
+            for info in directory::infos(&f.session, new.into_iter().take(room).collect()).await {
+                let id = info.sim_id.clone();
                 match robot(&f.ctx, &info) {
                     Some(r) => {
                         f.robots.lock().insert(id.clone(), Arc::new(r));
@@ -459,7 +447,7 @@ async fn discover(f: Follow) {
             }
             let mut gone = Vec::new();
             f.robots.lock().retain(|id, r| {
-                let keep = *r.missed.lock() < MISSED_ROUNDS;
+                let keep = r.missed.load(Ordering::Relaxed) < MISSED_ROUNDS;
                 if !keep {
                     r.close();
                     gone.push(id.clone());

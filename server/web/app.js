@@ -13,7 +13,6 @@ const app = {
   views: new Map(), // sim id -> view
   ws: null,
   sims: [],
-  peers: new Map(), // sim id -> a connected server's simulation
 };
 
 function say(text) {
@@ -75,18 +74,24 @@ async function refreshSims() {
   const body = $("#sims tbody");
   body.textContent = "";
   for (const s of v.sims) {
-    const tr = document.createElement("tr");
-    tr.dataset.sim = s.id;
-    cell(tr, "").appendChild(watchBox(s.id));
-    cell(tr, s.name).title = s.id;
-    cell(tr, s.status, "status-" + s.status);
-    cell(tr, `${s.recent_real_time_factor.toFixed(2)} / ${s.real_time_factor}`);
-    cell(tr, String(s.late_steps));
-    cell(tr, s.recording ? "\u25cf" : "").title = s.recording || "";
-    body.appendChild(tr);
+    body.appendChild(simRow(s, null));
     const view = app.views.get(s.id);
     if (view) view.summary = s;
   }
+}
+
+// A row of a simulation list; `server` is shown when given (a connected server's simulation).
+function simRow(s, server) {
+  const tr = document.createElement("tr");
+  tr.dataset.sim = s.id;
+  cell(tr, "").appendChild(watchBox(s.id));
+  cell(tr, s.name).title = s.id;
+  if (server !== null) cell(tr, server);
+  cell(tr, s.status, "status-" + s.status);
+  cell(tr, `${s.recent_real_time_factor.toFixed(2)} / ${s.real_time_factor}`);
+  cell(tr, String(s.late_steps));
+  cell(tr, s.recording ? "\u25cf" : "").title = s.recording || "";
+  return tr;
 }
 
 // The simulations of the servers this one is connected to over Zenoh: watchable here, but
@@ -94,21 +99,11 @@ async function refreshSims() {
 async function refreshPeers() {
   let v;
   try { v = await api("GET", "/v1/peers/sims"); } catch (e) { return; }
-  app.peers = new Map(v.sims.map((s) => [s.id, s]));
   $("#peers-section").hidden = v.sims.length === 0;
   const body = $("#peers tbody");
   body.textContent = "";
   for (const s of v.sims) {
-    const tr = document.createElement("tr");
-    tr.dataset.sim = s.id;
-    cell(tr, "").appendChild(watchBox(s.id));
-    cell(tr, s.name).title = s.id;
-    cell(tr, s.server_id || "replay");
-    cell(tr, s.status, "status-" + s.status);
-    cell(tr, `${s.recent_real_time_factor.toFixed(2)} / ${s.real_time_factor}`);
-    cell(tr, String(s.late_steps));
-    cell(tr, s.recording ? "\u25cf" : "").title = s.recording || "";
-    body.appendChild(tr);
+    body.appendChild(simRow(s, s.server_id || "replay"));
     const view = app.views.get(s.id);
     if (view) markRemote(view, s);
   }

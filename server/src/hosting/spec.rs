@@ -81,6 +81,14 @@ fn choice<T>(
     })
 }
 
+/// The fields of a JSON object built here.
+fn fields(v: Value) -> Map<String, Value> {
+    match v {
+        Value::Object(m) => m,
+        _ => Map::new(),
+    }
+}
+
 fn number(field: &str, v: &Value) -> Result<f64, ScenarioError> {
     v.as_f64().ok_or_else(|| wrong_type(field, "a number", v))
 }
@@ -139,10 +147,7 @@ impl HostingSpec {
             "record": self.record,
             "at_duration": self.at_duration.name(),
         });
-        match v {
-            Value::Object(m) => m,
-            _ => Map::new(),
-        }
+        fields(v)
     }
 
     /// The scenario as hosted: its own fields, and this spec as its host fields.
@@ -156,25 +161,24 @@ impl HostingSpec {
     /// document: the same names, ranges and defaults as [`HostingSpec::of`] (`null` is
     /// accepted as "the default", as it always was).
     pub fn schema_properties() -> Map<String, Value> {
-        let names = |all: Vec<&'static str>| {
-            let mut v: Vec<Value> = all.into_iter().map(Value::from).collect();
-            v.push(Value::Null);
-            Value::Array(v)
+        // A closed set of names (`null` too: the default).
+        let choice = |names: Vec<&'static str>, default: &str, description: &str| {
+            let mut values: Vec<Value> = names.into_iter().map(Value::from).collect();
+            values.push(Value::Null);
+            json!({"type": ["string", "null"], "enum": values, "default": default, "description": description})
         };
         let d = Self::default();
         let v = json!({
-            "mode": {
-                "type": ["string", "null"],
-                "enum": names(RunMode::ALL.iter().map(|m| m.name()).collect()),
-                "default": d.mode.name(),
-                "description": "Who computes the commands when hosted by `usmd serve`: the scenario's whole stack (`server`), a client's tau_CM (`wrench`), or a client's effector forces and joint commands (`direct`).",
-            },
-            "clock": {
-                "type": ["string", "null"],
-                "enum": names(ClockMode::ALL.iter().map(|m| m.name()).collect()),
-                "default": d.clock.name(),
-                "description": "How a hosted simulation advances: paced at `real_time_factor`, as fast as it goes, or one step per command or step request.",
-            },
+            "mode": choice(
+                RunMode::ALL.iter().map(|m| m.name()).collect(),
+                d.mode.name(),
+                "Who computes the commands when hosted by `usmd serve`: the scenario's whole stack (`server`), a client's tau_CM (`wrench`), or a client's effector forces and joint commands (`direct`).",
+            ),
+            "clock": choice(
+                ClockMode::ALL.iter().map(|m| m.name()).collect(),
+                d.clock.name(),
+                "How a hosted simulation advances: paced at `real_time_factor`, as fast as it goes, or one step per command or step request.",
+            ),
             "real_time_factor": {
                 "type": ["number", "null"], "minimum": MIN_REAL_TIME_FACTOR, "maximum": MAX_REAL_TIME_FACTOR,
                 "default": d.real_time_factor,
@@ -189,17 +193,13 @@ impl HostingSpec {
                 "type": ["boolean", "null"], "default": d.record,
                 "description": "Record the hosted session to MCAP from its creation; the server chooses the file.",
             },
-            "at_duration": {
-                "type": ["string", "null"],
-                "enum": names(AtDuration::ALL.iter().map(|m| m.name()).collect()),
-                "default": d.at_duration.name(),
-                "description": "What a hosted simulation does when it reaches `duration`: finish (status `finished`, recording closed), pause, or continue.",
-            },
+            "at_duration": choice(
+                AtDuration::ALL.iter().map(|m| m.name()).collect(),
+                d.at_duration.name(),
+                "What a hosted simulation does when it reaches `duration`: finish (status `finished`, recording closed), pause, or continue.",
+            ),
         });
-        match v {
-            Value::Object(m) => m,
-            _ => Map::new(),
-        }
+        fields(v)
     }
 }
 
