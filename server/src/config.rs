@@ -52,13 +52,25 @@ pub struct ServeArgs {
     /// Largest REST request body [bytes].
     #[arg(long, env = "USMD_MAX_BODY_BYTES")]
     pub max_body_bytes: Option<usize>,
-    /// Most HTTP connections at once (default 256); more wait to be accepted.
+    /// Most HTTP connections at once (default: the descriptor limit, raised to its hard
+    /// limit at start, less 1024 kept for the rest, at most 16384). At the cap, the connection
+    /// idle longest (no request in progress) is closed to admit a new one; when every one is
+    /// inside a request, a new one gets 503 at once.
     #[arg(long, env = "USMD_MAX_CONNECTIONS")]
     pub max_connections: Option<usize>,
-    /// Seconds an HTTP connection may make no progress (no byte read or written) before it
-    /// is closed (default 30).
+    /// Seconds a keep-alive HTTP connection may wait for its next request, and a request's
+    /// connection may make no progress (no byte read or written), before it is closed
+    /// (default 30).
     #[arg(long, env = "USMD_HTTP_IDLE_TIMEOUT")]
     pub http_idle_timeout: Option<f64>,
+    /// Seconds a request's headers may take from their first byte (a new connection's: from
+    /// its accept), however slowly they come (default 5).
+    #[arg(long, env = "USMD_HTTP_HEADER_TIMEOUT")]
+    pub http_header_timeout: Option<f64>,
+    /// Slowest average request body after the header timeout's grace [bytes/s] (default
+    /// 1024; 0: no minimum): a slower one is answered 408.
+    #[arg(long, env = "USMD_HTTP_MIN_BODY_RATE")]
+    pub http_min_body_rate: Option<f64>,
     /// Budget of the running realtime simulations' step time [cores] (default: none): a
     /// simulation whose measured step cost would take the total past it is refused (429)
     /// instead of making every simulation late. Set it from a measurement of this machine
@@ -146,6 +158,8 @@ pub struct FileConfig {
     pub max_body_bytes: Option<usize>,
     pub max_connections: Option<usize>,
     pub http_idle_timeout: Option<f64>,
+    pub http_header_timeout: Option<f64>,
+    pub http_min_body_rate: Option<f64>,
     pub max_load: Option<f64>,
     pub max_worker_utilisation: Option<f64>,
     pub max_replays: Option<usize>,
@@ -173,8 +187,13 @@ pub struct Limits {
     /// The largest state or info message a simulation may have; set when the Zenoh
     /// transport cannot fragment (LowLatency), not configured directly.
     pub max_message_bytes: Option<usize>,
-    pub max_connections: usize,
+    /// HTTP connections at once; `None`: from the descriptor limit at start
+    /// (`http::listener::default_max_connections`).
+    pub max_connections: Option<usize>,
     pub http_idle_s: f64,
+    pub http_header_timeout_s: f64,
+    /// [bytes/s]; 0: no minimum.
+    pub http_min_body_rate: f64,
     /// CPU budget of running realtime simulations [cores].
     pub max_load: f64,
     /// Busy fraction a scheduler worker may reach with a new realtime simulation.
@@ -195,8 +214,10 @@ impl Default for Limits {
             max_step_hz: 2000,
             max_body_bytes: 1 << 20,
             max_message_bytes: None,
-            max_connections: 256,
+            max_connections: None,
             http_idle_s: 30.0,
+            http_header_timeout_s: 5.0,
+            http_min_body_rate: 1024.0,
             max_load: f64::INFINITY,
             max_worker_utilisation: 0.9,
             max_replays: 16,
@@ -374,8 +395,17 @@ impl ServeConfig {
                 max_step_hz: args.max_step_hz.or(file.max_step_hz).unwrap_or(d.max_step_hz),
                 max_body_bytes: args.max_body_bytes.or(file.max_body_bytes).unwrap_or(d.max_body_bytes),
                 max_message_bytes: None,
-                max_connections: args.max_connections.or(file.max_connections).unwrap_or(d.max_connections).max(1),
+                max_connections: args.max_connections.or(file.max_connections).map(|n| n.max(1)),
                 http_idle_s: args.http_idle_timeout.or(file.http_idle_timeout).unwrap_or(d.http_idle_s),
+                http_header_timeout_s: args
+                    .http_header_timeout
+                    .or(file.http_header_timeout)
+                    .unwrap_or(d.http_header_timeout_s),
+                http_min_body_rate: args
+                    .http_min_body_rate
+                    .or(file.http_min_body_rate)
+                    .filter(|r| r.is_finite() && *r >= 0.0)
+                    .unwrap_or(d.http_min_body_rate),
                 max_load: args.max_load.or(file.max_load).filter(|x| *x > 0.0).unwrap_or(d.max_load),
                 max_worker_utilisation: args
                     .max_worker_utilisation

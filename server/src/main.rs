@@ -10,6 +10,12 @@ macro_rules! out {
     }};
 }
 
+/// jemalloc, with its background thread, gives freed pages back to the system within
+/// seconds, so that the memory a burst of connections or requests took is returned after it
+/// (glibc's allocator keeps a fragmented heap for good).
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::PathBuf;

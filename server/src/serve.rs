@@ -105,6 +105,7 @@ pub async fn run(
         None => None,
     };
     let watch = tokio::spawn(watch_stuck(scheduler.clone()));
+    let connections = http_connections(&limits);
     let app = router(ApiState {
         registry: registry.clone(),
         api_token: config.api_token.clone(),
@@ -113,13 +114,12 @@ pub async fn run(
         live_pages: Arc::new(tokio::sync::Semaphore::new(limits.max_live_pages)),
         foxglove: foxglove.clone(),
         peers: Arc::default(),
-    });
+        connections: connections.clone(),
+    })
+    .layer(axum::middleware::from_fn(crate::http::listener::track_requests))
+    .into_make_service_with_connect_info::<crate::http::listener::ConnHandle>();
     let timeout = crate::hosting::seconds(config.shutdown_timeout_s);
-    let listener = crate::http::listener::BoundedListener::new(
-        listener,
-        limits.max_connections,
-        crate::hosting::seconds(limits.http_idle_s).max(Duration::from_millis(100)),
-    );
+    let listener = crate::http::listener::BoundedListener::new(listener, connections.clone());
     // Graceful, but bounded: after the signal, connections still open after the shutdown
     // timeout (a download nobody reads) do not hold the recordings' closing back.
     let (signalled_tx, signalled_rx) = tokio::sync::oneshot::channel::<()>();
@@ -153,6 +153,29 @@ pub async fn run(
         tracing::warn!("zenoh session did not close in time");
     }
     Ok(())
+}
+
+/// The HTTP connections' bounds: the cap from the descriptor limit (raised to the hard one)
+/// unless given, and the deadlines.
+fn http_connections(limits: &crate::config::Limits) -> Arc<crate::http::listener::Connections> {
+    use crate::http::listener::{default_max_connections, raise_descriptor_limit, Connections, Policy};
+    let descriptors = raise_descriptor_limit();
+    let max_connections =
+        limits.max_connections.unwrap_or_else(|| default_max_connections(descriptors.unwrap_or(1024)));
+    if let Some(d) = descriptors {
+        if u64::try_from(max_connections).unwrap_or(u64::MAX) > d {
+            tracing::warn!(
+                "max_connections {max_connections} is above the descriptor limit {d}: accepts will fail first"
+            );
+        }
+    }
+    tracing::info!(max_connections, descriptors = ?descriptors, "HTTP connections");
+    Connections::new(Policy {
+        max_connections,
+        header_timeout: crate::hosting::seconds(limits.http_header_timeout_s).max(Duration::from_millis(100)),
+        idle: crate::hosting::seconds(limits.http_idle_s).max(Duration::from_millis(100)),
+        min_body_rate: limits.http_min_body_rate,
+    })
 }
 
 /// Every 250 ms: samples the workers' utilisation (admission), replaces a worker thread stuck

@@ -25,6 +25,8 @@ pub struct ApiState {
     pub foxglove: Option<Arc<crate::foxglove_live::FoxgloveLive>>,
     /// The last lookup of the connected servers' simulations.
     pub peers: Arc<crate::directory::Cache>,
+    /// The HTTP connections and their bounds (for `/metrics`).
+    pub connections: Arc<super::listener::Connections>,
 }
 
 /// RFC 9457 problem details.
@@ -134,6 +136,35 @@ pub fn json_object<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, se
     serde_json::from_value(value)
 }
 
+/// The body within `limit` bytes; a body that could not be read is answered by
+/// [`body_refused`].
 pub async fn read_body(body: Body, limit: usize) -> Result<Bytes, Response> {
-    axum::body::to_bytes(body, limit).await.map_err(|_| too_large(limit))
+    axum::body::to_bytes(body, limit).await.map_err(|e| body_refused(&e, limit))
+}
+
+/// Why a request body could not be read: 413 past the limit (a chunked body says so only as
+/// it comes), 408 when it came slower than the listener's minimum rate
+/// (`listener::MinRateBody`), 400 when the client cut it off.
+pub fn body_refused(e: &axum::Error, limit: usize) -> Response {
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    let mut length_limit = false;
+    while let Some(c) = cause {
+        if let Some(slow) = c.downcast_ref::<super::listener::SlowBody>() {
+            let mut p = Problem::new(StatusCode::REQUEST_TIMEOUT, slow.to_string());
+            p.limit = Some(format!("{} bytes/s", slow.min_rate));
+            return p.into_response();
+        }
+        length_limit |= c.is::<http_body_util::LengthLimitError>();
+        cause = c.source();
+    }
+    if length_limit {
+        let mut p = Problem::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("the request body was not read within the limit of {limit} bytes: {e}"),
+        );
+        p.limit = Some(format!("{limit} bytes"));
+        p.into_response()
+    } else {
+        Problem::new(StatusCode::BAD_REQUEST, format!("the request body was cut off: {e}")).into_response()
+    }
 }

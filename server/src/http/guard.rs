@@ -128,14 +128,7 @@ pub(super) async fn guard(State(st): State<ApiState>, req: Request, next: Next) 
     let (parts, body) = req.into_parts();
     match axum::body::to_bytes(body, limit).await {
         Ok(bytes) => next.run(Request::from_parts(parts, axum::body::Body::from(bytes))).await,
-        // Longer than the limit (a chunked body says so only as it comes), or cut off.
-        Err(e) => refuse(
-            Problem::new(
-                StatusCode::PAYLOAD_TOO_LARGE,
-                format!("the request body was not read within the limit of {limit} bytes: {e}"),
-            )
-            .into_response(),
-        ),
+        Err(e) => refuse(super::common::body_refused(&e, limit)),
     }
 }
 

@@ -117,6 +117,46 @@ pub(super) async fn metrics(State(st): State<ApiState>) -> Response {
     ] {
         let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}");
     }
+    let conns = &st.connections;
+    let _ = writeln!(
+        out,
+        "# HELP usm_http_connections HTTP connections open.\n# TYPE usm_http_connections gauge\nusm_http_connections {}\n\
+         # HELP usm_http_connections_max The HTTP connection cap.\n# TYPE usm_http_connections_max gauge\nusm_http_connections_max {}",
+        conns.len(),
+        conns.policy.max_connections
+    );
+    let s = &conns.stats;
+    for (name, help, value) in [
+        ("usm_http_connections_accepted_total", "HTTP connections accepted.", &s.accepted),
+        (
+            "usm_http_connections_evicted_total",
+            "HTTP connections closed at the cap to admit a new one (they had no request in progress).",
+            &s.evicted,
+        ),
+        (
+            "usm_http_connections_refused_total",
+            "HTTP connections refused (503) at the cap with every connection inside a request.",
+            &s.refused,
+        ),
+        (
+            "usm_http_header_timeouts_total",
+            "HTTP connections closed for headers not complete in time (or too large).",
+            &s.header_timeouts,
+        ),
+        (
+            "usm_http_slow_bodies_total",
+            "Request bodies refused (408) for coming slower than the minimum rate.",
+            &s.slow_bodies,
+        ),
+        (
+            "usm_http_idle_timeouts_total",
+            "HTTP connections closed idle: no next request on a keep-alive, or no progress inside a request.",
+            &s.idle_timeouts,
+        ),
+    ] {
+        let v = value.load(std::sync::atomic::Ordering::Relaxed);
+        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
+    }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }
 

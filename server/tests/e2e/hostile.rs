@@ -459,34 +459,6 @@ fn a_refused_request_with_a_late_body_never_costs_the_next_request() {
     }
 }
 
-#[test]
-fn idle_http_connections_are_closed_and_capped() {
-    let server = Server::start("slowloris", &["--http-idle-timeout", "1", "--max-connections", "4"]);
-    let addr = server.http.trim_start_matches("http://").to_owned();
-    let idle: Vec<TcpStream> = (0..4)
-        .map(|_| {
-            let mut s = TcpStream::connect(&addr).unwrap();
-            s.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n").unwrap(); // never ends
-            s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-            s
-        })
-        .collect();
-    std::thread::sleep(Duration::from_millis(200));
-    // The cap is reached: a fifth connection waits until the idle ones are closed.
-    let t = Instant::now();
-    let (s, _) = raw_http(&server, &format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"));
-    assert_eq!(s, 200);
-    let waited = t.elapsed();
-    assert!(waited > Duration::from_millis(500) && waited < Duration::from_secs(4), "{waited:?}");
-    // Each idle connection was closed by the server (EOF or reset), not left open.
-    for mut s in idle {
-        let mut rest = Vec::new();
-        if let Err(e) = s.read_to_end(&mut rest) {
-            assert_ne!(e.kind(), std::io::ErrorKind::WouldBlock, "still open: {e}");
-        }
-    }
-}
-
 /// A command far larger than any robot's is refused before it is decoded or recorded.
 #[test]
 fn an_oversized_command_is_refused_with_its_size() {

@@ -5,6 +5,7 @@ mod clients;
 mod harness;
 mod hostile;
 mod recording;
+mod slow_clients;
 
 use std::time::{Duration, Instant};
 
