@@ -84,6 +84,18 @@ pub struct ServeArgs {
     /// with --api-token only on a loopback address (the protocol has no authentication).
     #[arg(long, env = "USMD_FOXGLOVE")]
     pub foxglove: Option<SocketAddr>,
+    /// Most Foxglove clients at once, per Foxglove server (the main one and each replay's;
+    /// default 64); more are refused at once (503, closed).
+    #[arg(long, env = "USMD_MAX_FOXGLOVE_CLIENTS")]
+    pub max_foxglove_clients: Option<usize>,
+    /// Most bytes waiting for one Foxglove client (default 4 MiB): past it its oldest
+    /// message data are dropped, and a control message that does not fit closes it.
+    #[arg(long, env = "USMD_FOXGLOVE_BACKLOG_BYTES")]
+    pub foxglove_backlog_bytes: Option<usize>,
+    /// Seconds a Foxglove client with messages waiting may take none before it is closed
+    /// (default 5).
+    #[arg(long, env = "USMD_FOXGLOVE_CLIENT_TIMEOUT")]
+    pub foxglove_client_timeout: Option<f64>,
     /// Largest recording [bytes of messages, before compression] (default 4 GiB); a
     /// recording that reaches it is closed with an event.
     #[arg(long, env = "USMD_MAX_RECORDING_BYTES")]
@@ -152,6 +164,9 @@ pub struct FileConfig {
     pub max_downloads: Option<usize>,
     pub max_live_pages: Option<usize>,
     pub foxglove: Option<SocketAddr>,
+    pub max_foxglove_clients: Option<usize>,
+    pub foxglove_backlog_bytes: Option<usize>,
+    pub foxglove_client_timeout: Option<f64>,
     pub max_recording_bytes: Option<u64>,
     pub max_recording_s: Option<f64>,
     pub max_replay_file_bytes: Option<u64>,
@@ -182,6 +197,12 @@ pub struct Limits {
     pub max_replays: usize,
     pub max_downloads: usize,
     pub max_live_pages: usize,
+    /// Most clients of one Foxglove server.
+    pub max_foxglove_clients: usize,
+    /// Most bytes waiting for one Foxglove client.
+    pub foxglove_backlog_bytes: usize,
+    /// Longest a Foxglove client may take no byte with some waiting [s].
+    pub foxglove_client_timeout_s: f64,
     pub max_recording_bytes: u64,
     pub max_recording_s: f64,
     pub max_replay_file_bytes: u64,
@@ -202,6 +223,9 @@ impl Default for Limits {
             max_replays: 16,
             max_downloads: 8,
             max_live_pages: 32,
+            max_foxglove_clients: 64,
+            foxglove_backlog_bytes: 4 << 20,
+            foxglove_client_timeout_s: 5.0,
             max_recording_bytes: 4 << 30,
             max_recording_s: 86_400.0,
             max_replay_file_bytes: 1 << 30,
@@ -385,6 +409,24 @@ impl ServeConfig {
                 max_replays: args.max_replays.or(file.max_replays).unwrap_or(d.max_replays),
                 max_downloads: args.max_downloads.or(file.max_downloads).unwrap_or(d.max_downloads).max(1),
                 max_live_pages: args.max_live_pages.or(file.max_live_pages).unwrap_or(d.max_live_pages).max(1),
+                max_foxglove_clients: args
+                    .max_foxglove_clients
+                    .or(file.max_foxglove_clients)
+                    .unwrap_or(d.max_foxglove_clients)
+                    .max(1),
+                // Below 64 KiB the channels' advertisement at connection (one message per
+                // 100 channels, schemas included) would not fit.
+                foxglove_backlog_bytes: args
+                    .foxglove_backlog_bytes
+                    .or(file.foxglove_backlog_bytes)
+                    .unwrap_or(d.foxglove_backlog_bytes)
+                    .max(64 << 10),
+                foxglove_client_timeout_s: args
+                    .foxglove_client_timeout
+                    .or(file.foxglove_client_timeout)
+                    .filter(|x| x.is_finite() && *x > 0.0)
+                    .unwrap_or(d.foxglove_client_timeout_s)
+                    .clamp(0.1, 3600.0),
                 max_recording_bytes: args
                     .max_recording_bytes
                     .or(file.max_recording_bytes)

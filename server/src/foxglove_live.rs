@@ -8,9 +8,12 @@
 //! other (it finds simulations by their `info` queryables and subscribes to their states and
 //! events), so it knows nothing of the registry, the scheduler or HTTP, and a simulation
 //! does no work for it: a state is decoded and drawn only when a Foxglove client subscribes
-//! to that robot's scene. Slow Foxglove clients lose messages, never block: each has the
-//! crate's bounded backlog ([`BACKLOG`]). It only publishes: no client publishing, services
-//! or parameters.
+//! to that robot's scene. It only publishes: no client publishing, services or parameters.
+//!
+//! The crate's servers listen on loopback ports of the system's choosing; the addresses
+//! clients use are [`front`]'s, which caps the clients and bounds each in bytes and time
+//! ([`Bounds`]): slow Foxglove clients lose messages, never block, and one that does not
+//! read is closed.
 //!
 //! Each replay also gets a Foxglove server of its own (same host, a port of the system's
 //! choosing, in the replay's REST view and `info`-less log line) with Foxglove's playback
@@ -36,8 +39,16 @@ use zenoh::Wait as _;
 use crate::recording::scene::SceneBuilder;
 use crate::{directory, keys};
 
-/// Messages a Foxglove client may be behind before the oldest are dropped.
+mod front;
+pub use front::{Bounds, HANDSHAKE_TIMEOUT, MAX_CLIENT_MESSAGE_BYTES};
+
+/// Messages the crate queues for a client before it drops the oldest. Its client is our
+/// relay, which reads at once, so this only holds a burst (the channels advertised at
+/// connection are one message per 100 channels); the client's own backlog is the relay's,
+/// in bytes ([`Bounds::backlog_bytes`]).
 pub const BACKLOG: usize = 1024;
+/// Where the crate's servers listen: only the relays of [`front`] connect to them.
+const INNER_HOST: &str = "127.0.0.1";
 /// Most robots shown at once (this server's, its peers' and replays together).
 pub const MAX_ROBOTS: usize = directory::MAX_SIMS;
 /// Most replays with a Foxglove server of their own at once.
@@ -51,6 +62,8 @@ const MISSED_ROUNDS: u32 = 3;
 pub enum FoxgloveLiveError {
     #[error("foxglove server on {addr}: {reason}")]
     Start { addr: SocketAddr, reason: String },
+    #[error("foxglove live on {addr}: {source}")]
+    Bind { addr: SocketAddr, source: std::io::Error },
     #[error("zenoh: {0}")]
     Bus(String),
 }
@@ -132,7 +145,7 @@ type Robots = Arc<Mutex<HashMap<String, Arc<Robot>>>>;
 struct ReplayServer {
     robot: Arc<Robot>,
     handle: Mutex<Option<WebSocketServerHandle>>,
-    addr: SocketAddr,
+    front: front::Front,
 }
 
 impl ReplayServer {
@@ -146,6 +159,7 @@ impl ReplayServer {
 
     fn stop(&self) {
         self.robot.close();
+        self.front.stop();
         if let Some(h) = self.handle.lock().take() {
             drop(h.stop());
         }
@@ -223,10 +237,12 @@ impl foxglove::websocket::ServerListener for PlaybackListener {
 /// The running Foxglove server; dropping it stops it.
 pub struct FoxgloveLive {
     pub addr: SocketAddr,
+    front: front::Front,
     handle: Mutex<Option<foxglove::WebSocketServerHandle>>,
     discovery: tokio::task::JoinHandle<()>,
     replays: ReplayServers,
     session: zenoh::Session,
+    bounds: Bounds,
     _subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
 }
 
@@ -267,19 +283,33 @@ fn robot(ctx: &Arc<Context>, info: &v1::SimInfo) -> Option<Robot> {
 }
 
 impl FoxgloveLive {
-    /// Start the Foxglove server on `addr` and follow the bus of `session`.
-    pub async fn start(session: zenoh::Session, addr: SocketAddr, server_id: &str) -> Result<Self, FoxgloveLiveError> {
+    /// Start the Foxglove server on `addr`, its clients within `bounds` (the replays' too),
+    /// and follow the bus of `session`.
+    pub async fn start(
+        session: zenoh::Session,
+        addr: SocketAddr,
+        server_id: &str,
+        bounds: Bounds,
+    ) -> Result<Self, FoxgloveLiveError> {
         let start_err = |reason: String| FoxgloveLiveError::Start { addr, reason };
         let ctx = Context::new();
         let handle = foxglove::WebSocketServer::new()
             .name(format!("usmd {server_id}"))
-            .bind(addr.ip().to_string(), addr.port())
+            .bind(INNER_HOST, 0)
             .context(&ctx)
             .message_backlog_size(BACKLOG)
             .start()
             .await
             .map_err(|e| start_err(e.to_string()))?;
-        let addr = SocketAddr::new(addr.ip(), handle.port());
+        let inner = inner_addr(&handle);
+        let front = match front::Front::bind(addr, inner, bounds).await {
+            Ok(f) => f,
+            Err(source) => {
+                drop(handle.stop());
+                return Err(FoxgloveLiveError::Bind { addr, source });
+            }
+        };
+        let addr = front.addr;
         let robots: Robots = Arc::default();
         let replays: ReplayServers = Arc::default();
         let bus = |e: zenoh::Error| FoxgloveLiveError::Bus(e.to_string());
@@ -314,30 +344,46 @@ impl FoxgloveLive {
                 .map_err(bus)?;
             subscribers.push(sub);
         }
-        let follow = Follow { session: session.clone(), ctx, robots, replays: replays.clone(), host: addr.ip() };
+        let follow = Follow { session: session.clone(), ctx, robots, replays: replays.clone(), host: addr.ip(), bounds };
         let discovery = tokio::spawn(discover(follow));
-        tracing::info!(%addr, "foxglove live: ws://{addr}");
-        Ok(Self { addr, handle: Mutex::new(Some(handle)), discovery, replays, session, _subscribers: subscribers })
+        tracing::info!(%addr, max_clients = bounds.max_clients, "foxglove live: ws://{addr}");
+        Ok(Self {
+            addr,
+            front,
+            handle: Mutex::new(Some(handle)),
+            discovery,
+            replays,
+            session,
+            bounds,
+            _subscribers: subscribers,
+        })
     }
 
     /// The address of a replay's own Foxglove server (with playback control), opening it
     /// now if discovery has not yet; `None` when the replay is unknown or the servers are full.
     pub async fn replay_server(&self, sim_id: &str) -> Option<SocketAddr> {
         if let Some(r) = self.replays.lock().get(sim_id) {
-            return Some(r.addr);
+            return Some(r.front.addr);
         }
         let info = directory::info_of(&self.session, sim_id).await?;
-        open_replay(&self.session, &self.replays, self.addr.ip(), &info).await
+        open_replay(&self.session, &self.replays, self.addr.ip(), self.bounds, &info).await
     }
 
     /// The address of a replay's own Foxglove server, if it has one.
     pub fn replay_server_now(&self, sim_id: &str) -> Option<SocketAddr> {
-        self.replays.lock().get(sim_id).map(|r| r.addr)
+        self.replays.lock().get(sim_id).map(|r| r.front.addr)
+    }
+
+    /// Clients connected to the main Foxglove server now.
+    pub fn clients(&self) -> usize {
+        self.front.clients()
     }
 
     /// Stop serving (bounded: the crate closes its clients' connections).
     pub async fn stop(&self, timeout: Duration) {
         self.discovery.abort();
+        // The relays first: the crate's last writes then find closed sockets, not full ones.
+        self.front.stop();
         for r in std::mem::take(&mut *self.replays.lock()).into_values() {
             r.stop();
         }
@@ -353,6 +399,7 @@ impl FoxgloveLive {
 impl Drop for FoxgloveLive {
     fn drop(&mut self) {
         self.discovery.abort();
+        self.front.stop();
         for r in std::mem::take(&mut *self.replays.lock()).into_values() {
             r.stop();
         }
@@ -369,6 +416,12 @@ struct Follow {
     robots: Robots,
     replays: ReplayServers,
     host: std::net::IpAddr,
+    bounds: Bounds,
+}
+
+/// Where the crate's server listens.
+fn inner_addr(handle: &WebSocketServerHandle) -> SocketAddr {
+    SocketAddr::new(std::net::Ipv4Addr::LOCALHOST.into(), handle.port())
 }
 
 /// Open a replay's own Foxglove server: its timeline spans the replay's window.
@@ -376,6 +429,7 @@ async fn open_replay(
     session: &zenoh::Session,
     replays: &ReplayServers,
     host: std::net::IpAddr,
+    bounds: Bounds,
     info: &v1::SimInfo,
 ) -> Option<SocketAddr> {
     if info.replay_id.is_empty() || replays.lock().len() >= MAX_REPLAY_SERVERS {
@@ -387,7 +441,7 @@ async fn open_replay(
     let listener = Arc::new(PlaybackListener { session: session.clone(), sim_id: info.sim_id.clone() });
     let handle = foxglove::WebSocketServer::new()
         .name(format!("usmd replay {}", info.sim_id))
-        .bind(host.to_string(), 0)
+        .bind(INNER_HOST, 0)
         .context(&ctx)
         .capabilities([Capability::Time])
         .playback_time_range(start, end.max(start))
@@ -397,13 +451,21 @@ async fn open_replay(
         .await
         .map_err(|e| tracing::warn!(replay = %info.sim_id, "foxglove live: its server: {e}"))
         .ok()?;
-    let addr = SocketAddr::new(host, handle.port());
-    let server = Arc::new(ReplayServer { robot, handle: Mutex::new(Some(handle)), addr });
+    let front = match front::Front::bind(SocketAddr::new(host, 0), inner_addr(&handle), bounds).await {
+        Ok(f) => f,
+        Err(e) => {
+            tracing::warn!(replay = %info.sim_id, "foxglove live: its server: {e}");
+            drop(handle.stop());
+            return None;
+        }
+    };
+    let addr = front.addr;
+    let server = Arc::new(ReplayServer { robot, handle: Mutex::new(Some(handle)), front });
     let mut map = replays.lock();
     if let Some(other) = map.get(&info.sim_id) {
         // Opened meanwhile (a REST request and discovery at once): keep that one.
         server.stop();
-        return Some(other.addr);
+        return Some(other.front.addr);
     }
     map.insert(info.sim_id.clone(), server);
     tracing::info!(replay = %info.sim_id, "foxglove live: replay with playback control on ws://{addr}");
@@ -442,7 +504,7 @@ async fn discover(f: Follow) {
                     None => tracing::debug!(sim = %id, "foxglove live: its scenario does not parse"),
                 }
                 if !info.replay_id.is_empty() && !f.replays.lock().contains_key(&id) {
-                    open_replay(&f.session, &f.replays, f.host, &info).await;
+                    open_replay(&f.session, &f.replays, f.host, f.bounds, &info).await;
                 }
             }
             let mut gone = Vec::new();

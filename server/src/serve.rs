@@ -97,7 +97,12 @@ pub async fn run(
     }
     let foxglove = match config.foxglove {
         Some(addr) => {
-            let live = crate::foxglove_live::FoxgloveLive::start(session.clone(), addr, &config.server_id).await?;
+            let bounds = crate::foxglove_live::Bounds {
+                max_clients: limits.max_foxglove_clients,
+                backlog_bytes: limits.foxglove_backlog_bytes,
+                stall: crate::hosting::seconds(limits.foxglove_client_timeout_s),
+            };
+            let live = crate::foxglove_live::FoxgloveLive::start(session.clone(), addr, &config.server_id, bounds).await?;
             // One line that tests and scripts can wait for.
             println!("usmd foxglove ws://{}", live.addr);
             Some(Arc::new(live))
