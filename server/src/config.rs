@@ -88,8 +88,8 @@ pub struct ServeArgs {
     /// default 64); more are refused at once (503, closed).
     #[arg(long, env = "USMD_MAX_FOXGLOVE_CLIENTS")]
     pub max_foxglove_clients: Option<usize>,
-    /// Most bytes waiting for one Foxglove client (default 4 MiB): past it its oldest
-    /// message data are dropped, and a control message that does not fit closes it.
+    /// Most bytes waiting for one Foxglove client (default 1 MiB): past it its oldest
+    /// message data are dropped, and a control message waits for room.
     #[arg(long, env = "USMD_FOXGLOVE_BACKLOG_BYTES")]
     pub foxglove_backlog_bytes: Option<usize>,
     /// Seconds a Foxglove client with messages waiting may take none before it is closed
@@ -224,7 +224,7 @@ impl Default for Limits {
             max_downloads: 8,
             max_live_pages: 32,
             max_foxglove_clients: 64,
-            foxglove_backlog_bytes: 4 << 20,
+            foxglove_backlog_bytes: 1 << 20,
             foxglove_client_timeout_s: 5.0,
             max_recording_bytes: 4 << 30,
             max_recording_s: 86_400.0,

@@ -344,7 +344,8 @@ impl FoxgloveLive {
                 .map_err(bus)?;
             subscribers.push(sub);
         }
-        let follow = Follow { session: session.clone(), ctx, robots, replays: replays.clone(), host: addr.ip(), bounds };
+        let follow =
+            Follow { session: session.clone(), ctx, robots, replays: replays.clone(), host: addr.ip(), bounds };
         let discovery = tokio::spawn(discover(follow));
         tracing::info!(%addr, max_clients = bounds.max_clients, "foxglove live: ws://{addr}");
         Ok(Self {

@@ -102,7 +102,8 @@ pub async fn run(
                 backlog_bytes: limits.foxglove_backlog_bytes,
                 stall: crate::hosting::seconds(limits.foxglove_client_timeout_s),
             };
-            let live = crate::foxglove_live::FoxgloveLive::start(session.clone(), addr, &config.server_id, bounds).await?;
+            let live =
+                crate::foxglove_live::FoxgloveLive::start(session.clone(), addr, &config.server_id, bounds).await?;
             // One line that tests and scripts can wait for.
             println!("usmd foxglove ws://{}", live.addr);
             Some(Arc::new(live))

@@ -8,8 +8,8 @@
 //!
 //! - towards the client, a backlog bounded in bytes ([`Bounds::backlog_bytes`]): when it is
 //!   full, the oldest message data and time messages are dropped (what the crate does with
-//!   its own queue, by count); a control message (advertise, server info, status) that does
-//!   not fit closes the connection, as the crate does when its control queue is full;
+//!   its own queue, by count); a control message (advertise, server info, status) waits for
+//!   room, and the crate's side is not read meanwhile;
 //! - a client that takes no byte for [`Bounds::stall`] while it has some waiting is closed;
 //! - a client must finish its WebSocket handshake within [`HANDSHAKE_TIMEOUT`], and may
 //!   send messages of at most [`MAX_CLIENT_MESSAGE_BYTES`] (the crate would take 64 MiB).
@@ -46,17 +46,7 @@ pub struct Bounds {
 
 impl Default for Bounds {
     fn default() -> Self {
-        Self { max_clients: 64, backlog_bytes: 4 << 20, stall: Duration::from_secs(5) }
-    }
-}
-
-impl Bounds {
-    /// The most memory the relays of these bounds hold [bytes]: per client, the backlog and
-    /// one message arriving, the read buffers and one message from the client.
-    pub fn relay_bytes(&self) -> usize {
-        self.max_clients.saturating_mul(
-            2usize.saturating_mul(self.backlog_bytes).saturating_add(2 * CHUNK_BYTES + MAX_CLIENT_MESSAGE_BYTES),
-        )
+        Self { max_clients: 64, backlog_bytes: 1 << 20, stall: Duration::from_secs(5) }
     }
 }
 
@@ -91,8 +81,6 @@ enum Closed {
     Server,
     /// Took no byte for the stall time with some waiting.
     Stalled,
-    /// A control message did not fit into the backlog.
-    Overflow,
     HandshakeTimeout,
     /// A message or handshake head over its limit, or not WebSocket.
     TooLarge,
@@ -356,25 +344,30 @@ fn header(b: &[u8]) -> Option<Header> {
     (b.len() >= len).then_some(Header { fin: b0 & 0x80 != 0, opcode: b0 & 0x0f, len, payload })
 }
 
-/// One message waiting for the client.
+/// One message waiting for the client: its bytes are the next `len` of [`Down::bytes`].
 struct Item {
-    bytes: Vec<u8>,
+    len: usize,
     droppable: bool,
 }
 
 /// Server to client: the handshake's head, then whole frames in a backlog bounded in bytes.
+/// The backlog is one ring of bytes, not a buffer per message: freed whole when the client
+/// goes, it goes back to the system (thousands of small buffers stayed in the allocator).
 struct Down {
     budget: usize,
+    /// The bytes not yet written, of every item in order.
+    bytes: VecDeque<u8>,
     items: VecDeque<Item>,
-    /// Bytes in `items`.
-    queued: usize,
-    /// Bytes of the first item already written (it is never dropped then).
-    written: usize,
+    /// Whether the first item is partly written (it is never dropped then).
+    started: bool,
     /// Bytes read and not yet a whole item (the head, or the start of a frame).
     partial: Vec<u8>,
     in_head: bool,
     /// Bytes still to discard of a droppable frame too large for the backlog.
     skip: u64,
+    /// A control message in `partial` waits for room: the server is not read meanwhile
+    /// (the crate holds what follows, as it does for any client).
+    blocked: bool,
     /// Messages dropped.
     dropped: u64,
 }
@@ -383,12 +376,13 @@ impl Down {
     fn new(budget: usize) -> Self {
         Self {
             budget,
+            bytes: VecDeque::new(),
             items: VecDeque::new(),
-            queued: 0,
-            written: 0,
+            started: false,
             partial: Vec::new(),
             in_head: true,
             skip: 0,
+            blocked: false,
             dropped: 0,
         }
     }
@@ -400,32 +394,34 @@ impl Down {
             self.skip -= k as u64;
             data = &data[k..];
         }
-        self.partial.extend_from_slice(data);
+        // Taken out while frames move from it to the backlog; put back at the end.
+        let mut partial = std::mem::take(&mut self.partial);
+        partial.extend_from_slice(data);
         let mut at = 0;
         if self.in_head {
-            match self.partial.windows(4).position(|w| w == b"\r\n\r\n") {
+            match partial.windows(4).position(|w| w == b"\r\n\r\n") {
                 Some(i) => {
                     at = i + 4;
                     self.in_head = false;
-                    self.push(self.partial[..at].to_vec(), false)?;
+                    self.push(&partial[..at], false);
                 }
-                None if self.partial.len() > MAX_HEAD_BYTES => return Err(Closed::TooLarge),
-                None => return Ok(()),
+                None if partial.len() > MAX_HEAD_BYTES => return Err(Closed::TooLarge),
+                None => {
+                    self.partial = partial;
+                    return Ok(());
+                }
             }
         }
-        while let Some(h) = header(&self.partial[at..]) {
+        while let Some(h) = header(&partial[at..]) {
             let total = (h.len as u64).saturating_add(h.payload);
-            let have = (self.partial.len() - at) as u64;
+            let have = (partial.len() - at) as u64;
             // Message data (opcode 1) and time (2) in a whole binary frame: newer ones replace them.
-            let first = self.partial.get(at + h.len).copied();
+            let first = partial.get(at + h.len).copied();
             let droppable = h.fin && h.opcode == 2 && matches!(first, Some(1 | 2));
-            if total > self.budget as u64 {
-                if h.opcode == 2 && h.fin && first.is_none() && have < total {
-                    break; // the first payload byte says whether it may be dropped
-                }
-                if !droppable {
-                    return Err(Closed::Overflow);
-                }
+            if h.opcode == 2 && h.fin && first.is_none() && have < total {
+                break; // the first payload byte says whether it may be dropped
+            }
+            if total > self.budget as u64 && droppable {
                 self.dropped += 1;
                 let k = total.min(have);
                 self.skip = total - k;
@@ -436,53 +432,85 @@ impl Down {
                 break;
             }
             let end = at + total as usize;
-            let bytes = self.partial[at..end].to_vec();
+            if !self.push(&partial[at..end], droppable) {
+                // Left where it is; reading from the server waits until it fits.
+                self.blocked = true;
+                break;
+            }
             at = end;
-            self.push(bytes, droppable)?;
         }
-        self.partial.drain(..at);
+        partial.drain(..at);
+        self.partial = partial;
         Ok(())
     }
 
-    fn push(&mut self, bytes: Vec<u8>, droppable: bool) -> Result<(), Closed> {
-        if !self.make_room(bytes.len()) {
+    /// Queue a frame; `false` when it is a control message that must wait for room. A
+    /// message that can be dropped always goes (the oldest such make room, else it is
+    /// dropped itself); a control message goes when it fits, or alone into an empty backlog
+    /// (the advertisement of 100 channels, schemas included, is about 1 MB).
+    fn push(&mut self, frame: &[u8], droppable: bool) -> bool {
+        if !self.make_room(frame.len()) && !(self.items.is_empty() && !droppable) {
             if droppable {
                 self.dropped += 1;
-                return Ok(());
+                return true;
             }
-            return Err(Closed::Overflow);
+            return false;
         }
-        self.queued += bytes.len();
-        self.items.push_back(Item { bytes, droppable });
+        // Grown by hand: a ring that doubled past the budget would hold twice its bytes.
+        let want = self.bytes.len() + frame.len();
+        if want > self.bytes.capacity() {
+            let grown = (self.bytes.capacity() * 2).max(CHUNK_BYTES).min(self.budget).max(want);
+            self.bytes.reserve_exact(grown - self.bytes.len());
+        }
+        self.bytes.extend(frame);
+        self.items.push_back(Item { len: frame.len(), droppable });
+        true
+    }
+
+    /// After a write: the control message that waited for room, if it fits now.
+    fn unblock(&mut self) -> Result<(), Closed> {
+        if self.blocked {
+            self.blocked = false;
+            return self.take(&[]);
+        }
         Ok(())
     }
 
     /// Drop the oldest droppable messages (not one partly written) until `need` more fit.
     fn make_room(&mut self, need: usize) -> bool {
-        let mut i = usize::from(self.written > 0);
-        while self.queued + need > self.budget {
-            let Some(k) = self.items.iter().skip(i).position(|it| it.droppable) else { return false };
-            if let Some(it) = self.items.remove(i + k) {
-                self.queued -= it.bytes.len();
+        let first = usize::from(self.started);
+        while self.bytes.len() + need > self.budget {
+            let Some(i) = self.items.iter().skip(first).position(|it| it.droppable).map(|k| k + first) else {
+                return false;
+            };
+            // Usually near the front: little to move.
+            let offset: usize = self.items.iter().take(i).map(|it| it.len).sum();
+            if let Some(it) = self.items.remove(i) {
+                self.bytes.drain(offset..offset + it.len);
                 self.dropped += 1;
             }
-            i += k;
         }
         true
     }
 
-    /// What to write next.
+    /// What to write next (the bytes of one or more items).
     fn next(&self) -> Option<&[u8]> {
-        self.items.front().map(|it| &it.bytes[self.written..])
+        let (a, _) = self.bytes.as_slices();
+        (!a.is_empty()).then_some(a)
     }
 
-    fn wrote(&mut self, n: usize) {
-        self.written += n;
-        if self.items.front().is_some_and(|it| it.bytes.len() <= self.written) {
-            if let Some(it) = self.items.pop_front() {
-                self.queued -= it.bytes.len();
+    fn wrote(&mut self, mut n: usize) {
+        self.bytes.drain(..n.min(self.bytes.len()));
+        while n > 0 {
+            let Some(front) = self.items.front_mut() else { break };
+            if front.len > n {
+                front.len -= n;
+                self.started = true;
+                return;
             }
-            self.written = 0;
+            n -= front.len;
+            self.items.pop_front();
+            self.started = false;
         }
     }
 }
@@ -507,7 +535,7 @@ async fn downstream(
             return Closed::Server;
         }
         tokio::select! {
-            r = from.readable(), if server_open => {
+            r = from.readable(), if server_open && !down.blocked => {
                 if r.is_err() {
                     server_open = false;
                     continue;
@@ -535,6 +563,9 @@ async fn downstream(
                     Ok(n) => {
                         down.wrote(n);
                         progress = Instant::now();
+                        if let Err(why) = down.unblock() {
+                            return why;
+                        }
                     }
                     Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
                     Err(_) => return Closed::Io,
@@ -565,6 +596,12 @@ mod tests {
         }
         f.extend(payload);
         f
+    }
+
+    /// The bytes of item `i` of the backlog.
+    fn item(d: &Down, i: usize) -> Vec<u8> {
+        let offset: usize = d.items.iter().take(i).map(|it| it.len).sum();
+        d.bytes.iter().skip(offset).take(d.items[i].len).copied().collect()
     }
 
     fn data(len: usize) -> Vec<u8> {
@@ -600,14 +637,21 @@ mod tests {
         for piece in stream.chunks(7) {
             d.take(piece).unwrap();
         }
-        assert!(d.queued <= 1000, "{}", d.queued);
+        assert!(d.bytes.len() <= 1000, "{}", d.bytes.len());
         assert!(d.dropped > 0);
         // The head and the advertisement are still first, in order.
-        assert!(d.items[0].bytes.starts_with(b"HTTP/1.1 101"));
-        assert_eq!(d.items[1].bytes, advertise);
-        // A control message that cannot fit closes the client.
+        assert!(item(&d, 0).starts_with(b"HTTP/1.1 101"));
+        assert_eq!(item(&d, 1), advertise);
+        // A control message that does not fit waits, and goes once the backlog is written.
         let big = frame(1, &vec![b'x'; 1200]);
-        assert_eq!(d.take(&big), Err(Closed::Overflow));
+        d.take(&big).unwrap();
+        assert!(d.blocked);
+        while let Some(n) = d.next().map(<[u8]>::len) {
+            d.wrote(n);
+            d.unblock().unwrap();
+        }
+        assert!(!d.blocked);
+        assert!(d.partial.is_empty());
     }
 
     #[test]
@@ -621,7 +665,7 @@ mod tests {
         }
         assert_eq!(d.dropped, 1);
         assert_eq!(d.items.len(), 2);
-        assert_eq!(d.items[1].bytes, data(50));
+        assert_eq!(item(&d, 1), data(50));
         assert!(d.partial.is_empty());
     }
 
@@ -634,9 +678,13 @@ mod tests {
         d.wrote(10);
         d.take(&data(150)).unwrap();
         d.take(&data(150)).unwrap();
-        assert_eq!(d.items[0].bytes.len(), data(100).len());
-        assert_eq!(d.written, 10);
-        assert!(d.queued <= 300);
+        assert_eq!(d.items[0].len, data(100).len() - 10);
+        assert!(d.started);
+        assert!(d.bytes.len() <= 300);
+        // Written to the end: the next item is whole again.
+        d.wrote(d.items[0].len);
+        assert!(!d.started);
+        assert_eq!(d.bytes.len(), d.items.iter().map(|it| it.len).sum::<usize>());
     }
 
     #[test]
@@ -656,6 +704,8 @@ mod tests {
         f.check(&first).unwrap();
         let mut cont = vec![0x80, 0x80 | 126];
         cont.extend(600u16.to_be_bytes());
+        // Known once its mask (4 bytes) is there.
+        cont.extend([0; 4]);
         assert_eq!(f.check(&cont), Err(Closed::TooLarge));
         let mut g = Frames::new(1000);
         assert_eq!(g.check(&vec![b'a'; MAX_HEAD_BYTES + 1]), Err(Closed::TooLarge));

@@ -2,6 +2,7 @@
 //! End-to-end: real `usmd serve` processes on loopback, driven over HTTP and Zenoh.
 
 mod clients;
+mod foxglove_flood;
 mod harness;
 mod hostile;
 mod recording;
