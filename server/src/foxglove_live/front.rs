@@ -449,7 +449,9 @@ impl Down {
     /// dropped itself); a control message goes when it fits, or alone into an empty backlog
     /// (the advertisement of 100 channels, schemas included, is about 1 MB).
     fn push(&mut self, frame: &[u8], droppable: bool) -> bool {
-        if !self.make_room(frame.len()) && !(self.items.is_empty() && !droppable) {
+        // A control message into an empty backlog goes whatever its size.
+        let alone = self.items.is_empty() && !droppable;
+        if !self.make_room(frame.len()) && !alone {
             if droppable {
                 self.dropped += 1;
                 return true;
