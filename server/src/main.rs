@@ -96,10 +96,13 @@ enum Command {
 }
 
 fn init_logs() {
+    // The foxglove crate logs an error for every client that resets; its clients are our own
+    // bounded front's relays, which log what they drop (throttled), so a client reconnecting
+    // in a loop cannot fill the log.
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,foxglove=off")),
         )
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))

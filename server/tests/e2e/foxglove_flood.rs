@@ -29,30 +29,6 @@ const T: Duration = Duration::from_secs(10);
 /// read is given).
 const HOLD: Duration = Duration::from_secs(10);
 
-/// The test opens thousands of sockets: its soft descriptor limit goes up to the hard one
-/// (usmd, its child, inherits it).
-fn raise_descriptor_limit() -> u64 {
-    use rustix::process::{getrlimit, setrlimit, Resource, Rlimit};
-    let r = getrlimit(Resource::Nofile);
-    let _ = setrlimit(Resource::Nofile, Rlimit { current: r.maximum, maximum: r.maximum });
-    getrlimit(Resource::Nofile).current.unwrap_or(u64::MAX)
-}
-
-fn proc_status_kib(pid: u32, field: &str) -> u64 {
-    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    text.lines()
-        .find_map(|l| l.strip_prefix(field).and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok()))
-        .unwrap_or_else(|| panic!("no {field} in /proc/{pid}/status"))
-}
-
-fn rss_bytes(pid: u32) -> u64 {
-    proc_status_kib(pid, "VmRSS:") * 1024
-}
-
-fn descriptors(pid: u32) -> usize {
-    std::fs::read_dir(format!("/proc/{pid}/fd")).map(|d| d.count()).unwrap_or(0)
-}
-
 /// A Foxglove client's WebSocket handshake, bounded in time; `None` when refused or closed.
 fn handshake(addr: &str) -> Option<tungstenite::WebSocket<TcpStream>> {
     use tungstenite::client::IntoClientRequest;

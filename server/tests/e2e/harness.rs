@@ -317,3 +317,27 @@ pub fn get_one(session: &zenoh::Session, key: &str) -> Vec<u8> {
     let reply = r.recv_timeout(Duration::from_secs(10)).unwrap().expect("a reply");
     reply.result().expect("an ok reply").payload().to_bytes().into_owned()
 }
+
+/// Tests that open thousands of sockets: the soft descriptor limit goes up to the hard one
+/// (a usmd started afterwards inherits it); the limit in force.
+pub fn raise_descriptor_limit() -> u64 {
+    use rustix::process::{getrlimit, setrlimit, Resource, Rlimit};
+    let r = getrlimit(Resource::Nofile);
+    let _ = setrlimit(Resource::Nofile, Rlimit { current: r.maximum, maximum: r.maximum });
+    getrlimit(Resource::Nofile).current.unwrap_or(u64::MAX)
+}
+
+/// A process's resident memory [bytes], from /proc.
+pub fn rss_bytes(pid: u32) -> u64 {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kib: u64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:").and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok()))
+        .unwrap_or_else(|| panic!("no VmRSS in /proc/{pid}/status"));
+    kib * 1024
+}
+
+/// A process's open descriptors, from /proc.
+pub fn descriptors(pid: u32) -> usize {
+    std::fs::read_dir(format!("/proc/{pid}/fd")).map(|d| d.count()).unwrap_or(0)
+}

@@ -1207,10 +1207,15 @@ fn foxglove_live_serves_every_simulation_and_replay_and_a_stalled_client_slows_n
     p.read_until(Duration::from_secs(1), |_, _, _| {}, |_| false);
     assert!(p.other.iter().any(|b| b.first() == Some(&2)), "time messages");
 
-    // A deleted simulation's channels are withdrawn.
+    // A deleted simulation's channels are withdrawn (told to a client that subscribes to
+    // nothing: `c` stopped reading its subscriptions above, and the front closes a client that
+    // takes nothing for 5 s).
+    drop(c);
+    let mut d = FoxClient::connect(&fox);
+    d.read_until(T, |_, _, _| {}, |c| c.channels.contains_key(&st));
     let (s, _) = server.request("DELETE", &format!("/v1/sims/{sim}"), None);
     assert_eq!(s, 204);
-    c.read_until(T, |_, _, _| {}, |c| !c.channels.contains_key(&st));
-    assert!(!c.channels.contains_key(&st), "{st} still advertised");
+    d.read_until(T, |_, _, _| {}, |c| !c.channels.contains_key(&st));
+    assert!(!d.channels.contains_key(&st), "{st} still advertised");
     drop(stalled);
 }
