@@ -48,7 +48,7 @@ pub struct ReplayOptions {
 }
 
 /// The latest start or end time a replay accepts [s] (the scenario's longest duration).
-const MAX_WINDOW_S: f64 = usm_core::scenario::MAX_DURATION_S;
+pub(crate) const MAX_WINDOW_S: f64 = usm_core::scenario::MAX_DURATION_S;
 
 impl ReplayOptions {
     /// The accepted ranges, with the REST request's field names: `rate` as a real-time factor,

@@ -53,7 +53,6 @@ use crate::config::Limits;
         replays::ReplayRequest,
         replays::ReplayView,
         replays::ReplayControl,
-        replays::ReplayAction,
         web::ShippedScenario,
         peers::PeerSimList,
         peers::PeerSimView
@@ -260,6 +259,39 @@ mod tests {
                 }
             }
             assert_eq!(d.pointer("/components/securitySchemes/bearer").is_some(), protected);
+        }
+    }
+
+    /// Issue 22: replay control is one variant per action, each with `action` a single
+    /// value, its own field required within the handler's range, and nothing else.
+    #[test]
+    fn the_replay_control_schema_has_one_exact_variant_per_action() {
+        let d = doc(false);
+        let body = at(&d, "/paths/~1v1~1replays~1{id}~1control/post/requestBody/content/application~1json/schema");
+        assert_eq!(body, &json!({"$ref": "#/components/schemas/ReplayControl"}));
+        let variants = at(&d, "/components/schemas/ReplayControl/oneOf").as_array().unwrap();
+        assert_eq!(variants.len(), replays::ReplayAction::ALL.len());
+        for (v, action) in variants.iter().zip(replays::ReplayAction::ALL) {
+            assert_eq!(v["properties"]["action"]["enum"], json!([action.name()]), "{v}");
+            assert_eq!(v["additionalProperties"], json!(false), "{v}");
+            let props: Vec<&String> = v["properties"].as_object().unwrap().keys().collect();
+            let mut required: Vec<&str> =
+                v["required"].as_array().unwrap().iter().map(|r| r.as_str().unwrap()).collect();
+            required.sort_unstable();
+            match action.field() {
+                None => {
+                    assert_eq!(props, ["action"], "{v}");
+                    assert_eq!(required, ["action"], "{v}");
+                }
+                Some(f) => {
+                    assert_eq!(props.len(), 2, "{v}");
+                    let mut want = vec!["action", f.name];
+                    want.sort_unstable();
+                    assert_eq!(required, want, "{v}");
+                    let field = &v["properties"][f.name];
+                    assert_eq!((field["minimum"].as_f64(), field["maximum"].as_f64()), (Some(f.min), Some(f.max)));
+                }
+            }
         }
     }
 

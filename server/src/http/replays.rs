@@ -140,7 +140,7 @@ pub(super) async fn delete_replay(State(st): State<ApiState>, Path(id): Path<Str
 }
 
 /// What to do to a replay.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ReplayAction {
     Pause,
@@ -153,8 +153,55 @@ pub enum ReplayAction {
     Rate,
 }
 
-/// A change to a running replay, as its Zenoh `control` queryable takes it.
-#[derive(Debug, Deserialize, ToSchema)]
+/// The field a control action takes besides `action`: its name, range and meaning (the
+/// schema's and the handler's one definition).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ActionField {
+    pub name: &'static str,
+    pub min: f64,
+    pub max: f64,
+    pub what: &'static str,
+}
+
+const TIME_S: ActionField =
+    ActionField { name: "time_s", min: 0.0, max: crate::replay::MAX_WINDOW_S, what: "Simulated time to seek to [s]." };
+const RATE: ActionField = ActionField {
+    name: "rate",
+    min: crate::hosting::spec::MIN_REAL_TIME_FACTOR,
+    max: crate::hosting::spec::MAX_REAL_TIME_FACTOR,
+    what: "Speed relative to the recording.",
+};
+
+impl ReplayAction {
+    /// Every action, in the order the schema lists them.
+    pub const ALL: [Self; 5] = [Self::Pause, Self::Resume, Self::Reset, Self::Seek, Self::Rate];
+
+    /// Its name on the wire.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pause => "pause",
+            Self::Resume => "resume",
+            Self::Reset => "reset",
+            Self::Seek => "seek",
+            Self::Rate => "rate",
+        }
+    }
+
+    /// The one field this action takes besides `action`, if any: the schema's variant of the
+    /// action requires it, and a request of any other action may not carry it.
+    pub fn field(self) -> Option<ActionField> {
+        match self {
+            Self::Pause | Self::Resume | Self::Reset => None,
+            Self::Seek => Some(TIME_S),
+            Self::Rate => Some(RATE),
+        }
+    }
+}
+
+/// A change to a running replay, as its Zenoh `control` queryable takes it: a plain struct
+/// (the wire format, and the 422 naming a missing field, as they always were), whose schema
+/// says per action what [`ReplayControl::to_request`] accepts (below).
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReplayControl {
     pub action: ReplayAction,
@@ -166,15 +213,89 @@ pub struct ReplayControl {
     pub rate: Option<f64>,
 }
 
+impl ReplayControl {
+    /// The Zenoh control request this asks for, or a 422 naming the field: the action's own
+    /// field is present and in its range, and no other action's field is there (it would be
+    /// ignored, while the client meant something by it).
+    fn to_request(&self) -> Result<usm_proto::v1::ControlRequest, Response> {
+        use usm_proto::v1::{ControlAction, ControlRequest};
+        let refuse =
+            |field: &str, why: String| Problem::new(StatusCode::UNPROCESSABLE_ENTITY, why).field(field).into_response();
+        let action = self.action.name();
+        let own = self.action.field();
+        for (field, value) in [(TIME_S, self.time_s), (RATE, self.rate)] {
+            let name = field.name;
+            match (own == Some(field), value) {
+                (true, None) => return Err(refuse(name, format!("{name}: missing ({action} needs it)"))),
+                (true, Some(x)) => usm_core::scenario::in_range(name, x, field.min, field.max)
+                    .map_err(|e| refuse(name, e.to_string()))?,
+                (false, Some(_)) => {
+                    let owner =
+                        ReplayAction::ALL.into_iter().find(|a| a.field() == Some(field)).map_or("", |a| a.name());
+                    return Err(refuse(name, format!("{name}: not a field of {action} (only of {owner})")));
+                }
+                (false, None) => {}
+            }
+        }
+        let action = match self.action {
+            ReplayAction::Pause => ControlAction::Pause,
+            ReplayAction::Resume => ControlAction::Resume,
+            ReplayAction::Reset => ControlAction::Reset,
+            ReplayAction::Seek => ControlAction::Seek,
+            ReplayAction::Rate => ControlAction::SetRealTimeFactor,
+        };
+        Ok(ControlRequest {
+            action: action as i32,
+            seek_time_s: self.time_s.unwrap_or(0.0),
+            real_time_factor: self.rate.unwrap_or(0.0),
+            ..Default::default()
+        })
+    }
+}
+
+/// The request's schema, exactly what the handler accepts: one object per action (`oneOf`),
+/// its `action` a single value, the action's own field required within its range, nothing
+/// else (serde denies unknown fields, [`ReplayControl::to_request`] the other actions'). A
+/// derive cannot say this of a struct.
+impl utoipa::PartialSchema for ReplayControl {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{AdditionalProperties, ObjectBuilder, OneOfBuilder, Type};
+        let mut one_of = OneOfBuilder::new().description(Some(
+            "A change to a running replay, as its Zenoh `control` queryable takes it: `pause`, `resume`, \
+             `reset` (to the start of its window), `seek` to `time_s`, `rate` to `rate`; each action with \
+             its own field only.",
+        ));
+        for a in ReplayAction::ALL {
+            let mut variant = ObjectBuilder::new()
+                .title(Some(a.name()))
+                .property("action", ObjectBuilder::new().schema_type(Type::String).enum_values(Some([a.name()])))
+                .required("action")
+                .additional_properties(Some(AdditionalProperties::FreeForm(false)));
+            if let Some(f) = a.field() {
+                let number = ObjectBuilder::new()
+                    .schema_type(Type::Number)
+                    .minimum(Some(f.min))
+                    .maximum(Some(f.max))
+                    .description(Some(f.what));
+                variant = variant.property(f.name, number).required(f.name);
+            }
+            one_of = one_of.item(variant);
+        }
+        one_of.into()
+    }
+}
+
+impl utoipa::ToSchema for ReplayControl {}
+
 /// How long the replay's control queryable may take to answer.
 const CONTROL_WAIT: std::time::Duration = std::time::Duration::from_secs(2);
 
 /// Pause, resume, seek, restart a replay or change its rate: the same request its Zenoh
 /// `control` queryable takes, for the web view and curl.
 #[utoipa::path(post, path = "/v1/replays/{id}/control", params(("id" = String, Path)), request_body = ReplayControl,
-    responses((status = 200, body = ReplayView), (status = 400, description = "not a control request"), (status = 422, description = "seek without time_s, rate without rate, or a value the replay refuses"), (status = 404, description = "no such replay"), (status = 503, description = "the replay did not answer in time")))]
+    responses((status = 200, body = ReplayView), (status = 400, description = "not a control request"), (status = 422, description = "an action without its field or with another action's, a value out of its range (the field named), or a value the replay refuses"), (status = 404, description = "no such replay"), (status = 503, description = "the replay did not answer in time")))]
 pub(super) async fn control_replay(State(st): State<ApiState>, Path(id): Path<String>, body: Body) -> Response {
-    use usm_proto::v1::{ControlAction, ControlReply, ControlRequest};
+    use usm_proto::v1::ControlReply;
     use usm_proto::Message as _;
     let bytes = match read_body(body, st.registry.limits.max_body_bytes).await {
         Ok(b) => b,
@@ -184,27 +305,13 @@ pub(super) async fn control_replay(State(st): State<ApiState>, Path(id): Path<St
         Ok(r) => r,
         Err(e) => return Problem::new(StatusCode::BAD_REQUEST, format!("replay control: {e}")).into_response(),
     };
+    let request = match req.to_request() {
+        Ok(r) => r,
+        Err(refused) => return refused,
+    };
     if st.registry.replay_view(&id, |_| ()).is_none() {
         return Problem::new(StatusCode::NOT_FOUND, format!("no replay {id:?}")).into_response();
     }
-    let (action, field) = match req.action {
-        ReplayAction::Pause => (ControlAction::Pause, None),
-        ReplayAction::Resume => (ControlAction::Resume, None),
-        ReplayAction::Reset => (ControlAction::Reset, None),
-        ReplayAction::Seek => (ControlAction::Seek, Some(("time_s", req.time_s))),
-        ReplayAction::Rate => (ControlAction::SetRealTimeFactor, Some(("rate", req.rate))),
-    };
-    if let Some((name, None)) = field {
-        return Problem::new(StatusCode::UNPROCESSABLE_ENTITY, format!("{:?} needs {name}", req.action))
-            .field(name)
-            .into_response();
-    }
-    let request = ControlRequest {
-        action: action as i32,
-        seek_time_s: req.time_s.unwrap_or(0.0),
-        real_time_factor: req.rate.unwrap_or(0.0),
-        ..Default::default()
-    };
     let session = &st.registry.session;
     let reply = async {
         let replies =
@@ -219,7 +326,7 @@ pub(super) async fn control_replay(State(st): State<ApiState>, Path(id): Path<St
             None => Problem::new(StatusCode::NOT_FOUND, format!("replay {id} ended")).into_response(),
         },
         Ok(Some(r)) => Problem::new(StatusCode::UNPROCESSABLE_ENTITY, r.error)
-            .field(field.map_or("action", |(name, _)| name))
+            .field(req.action.field().map_or("action", |f| f.name))
             .into_response(),
         _ => {
             Problem::new(StatusCode::SERVICE_UNAVAILABLE, format!("replay {id} did not answer in time")).into_response()
