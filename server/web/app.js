@@ -221,11 +221,54 @@ function setupCreate() {
   });
 }
 
+// --- the page's link: /#watch=ID[,ID2] ------------------------------------------------------
+// A bookmark or a shared link opens the page watching those simulations or replays (users'
+// bookmarks rely on this form: docs/live-view.md). The hash follows the ticks (replaceState:
+// no history entry per tick), and a new hash (edited, or another link) is followed.
+
+// The ids of the hash, or null when it names none (then the page keeps what it watches).
+function hashIds() {
+  const m = /^#watch=(.*)$/.exec(location.hash);
+  if (!m) return null;
+  const ids = [];
+  for (const part of m[1].split(",")) {
+    let id = "";
+    try { id = decodeURIComponent(part).trim(); } catch (_) { /* a malformed escape: no id */ }
+    if (id && !ids.includes(id)) ids.push(id);
+  }
+  return ids;
+}
+
+function writeHash() {
+  const ids = [...app.watched];
+  const hash = ids.length ? "#watch=" + ids.map(encodeURIComponent).join(",") : "";
+  if (location.hash !== hash) history.replaceState(null, "", location.pathname + location.search + hash);
+}
+
+function followHash() {
+  const ids = hashIds();
+  if (ids === null) return;
+  const want = new Set(ids);
+  for (const id of [...app.watched]) if (!want.has(id)) setWatched(id, false);
+  for (const id of want) if (!app.watched.has(id)) setWatched(id, true);
+}
+
+// A watched id the server found no simulation or replay for (a stale bookmark, a finished
+// replay): its view says so, and recovers if one appears (the watch is repeated).
+function markMissing(view, why) {
+  view.el.classList.add("missing");
+  const st = $(".status", view.el);
+  st.textContent = "not found";
+  st.className = "status status-missing";
+  $(".clock", view.el).textContent = why;
+}
+
 // --- live states --------------------------------------------------------------------------
 
 function setWatched(id, on) {
   if (on) app.watched.add(id); else app.watched.delete(id);
   localStorage.setItem("usm-watch", JSON.stringify([...app.watched]));
+  writeHash();
   for (const box of document.querySelectorAll(`input[data-sim="${CSS.escape(id)}"]`)) box.checked = on;
   if (on && !app.views.has(id)) app.views.set(id, makeView(id));
   if (!on && app.views.has(id)) {
@@ -255,9 +298,12 @@ function connect() {
   ws.addEventListener("message", (ev) => {
     const m = JSON.parse(ev.data);
     const view = app.views.get(m.sim);
-    if (m.type === "error") { say(m.message); return; }
+    if (m.type === "error") {
+      if (view) markMissing(view, m.message); else say(m.message);
+      return;
+    }
     if (!view) return;
-    if (m.type === "model") view.model = m;
+    if (m.type === "model") { view.model = m; view.el.classList.remove("missing"); }
     else if (m.type === "state") addState(view, m);
   });
 }
@@ -480,8 +526,16 @@ function start() {
   token.addEventListener("change", () => { app.token = token.value; localStorage.setItem("usm-token", app.token); });
   setupCreate();
   loadShipped();
+  const linked = hashIds();
+  if (linked !== null) {
+    // A link says what to watch, whatever this browser watched last time.
+    app.watched = new Set(linked);
+    localStorage.setItem("usm-watch", JSON.stringify(linked));
+  }
   for (const id of app.watched) app.views.set(id, makeView(id));
   $("#hint").hidden = app.views.size > 0;
+  writeHash();
+  window.addEventListener("hashchange", followHash);
   refreshSims();
   refreshPeers();
   refreshRecordings();

@@ -32,13 +32,27 @@ def rest(server: Server, path: str) -> dict:
 
 
 def until(what: str, cond, timeout: float = 20.0):
+    from selenium.common.exceptions import StaleElementReferenceException
+
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        v = cond()
+        try:
+            v = cond()
+        except StaleElementReferenceException:
+            # The page rebuilds its lists every second: an element found may be replaced
+            # before it is read; find it again.
+            v = None
         if v:
             return v
         time.sleep(0.1)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def click(browser, css: str):
+    """Clicks an element of the page's lists, found again if the page replaced it first."""
+    from selenium.webdriver.common.by import By
+
+    until(f"a click on {css}", lambda: browser.find_element(By.CSS_SELECTOR, css).click() or True)
 
 
 @pytest.fixture
@@ -82,16 +96,16 @@ def test_the_page_shows_steers_and_creates_simulations(tmp_path, browser):
         browser.get(server.http + "/")
         assert "usm-sim" in browser.title
         # Every demo simulation is listed.
-        sims = until("the demo simulations in the list", lambda: [
-            r for r in browser.find_elements(By.CSS_SELECTOR, "#sims tbody tr")] if len(
-            browser.find_elements(By.CSS_SELECTOR, "#sims tbody tr")) >= 4 else None)
-        names = {r.find_elements(By.TAG_NAME, "td")[1].text for r in sims}
+        # (The names are read in one script: the list is rebuilt every second.)
+        names = set(until("the demo simulations in the list", lambda: (lambda n: n if len(n) >= 4 else None)(
+            browser.execute_script(
+                "return [...document.querySelectorAll('#sims tbody tr')].map(r => r.cells[1].textContent)"))))
         assert {"paper-case-1", "paper-case-2", "paper-case-3", "paper-case-4"} <= names, names
         listed = rest(server, "/v1/sims")["sims"]
         case1 = next(s["id"] for s in listed if s["name"] == "paper-case-1")
 
         # Watch paper case 1: its canvas draws the robot, and the drawing moves.
-        browser.find_element(By.CSS_SELECTOR, f'#sims input[data-sim="{case1}"]').click()
+        click(browser, f'#sims input[data-sim="{case1}"]')
         canvas = f"top-{case1}"
         first = until("the robot drawn", lambda: (lambda v: v if v and v[0] > 20 and v[1] > 50 else None)(
             browser.execute_script(COUNT_COLOURS, canvas)))
@@ -141,9 +155,10 @@ def test_the_page_shows_steers_and_creates_simulations(tmp_path, browser):
             remote = peer.create(json.loads((ROOT / "scenarios" / "paper-case-2.json").read_text()))["id"]
             row = until("the peer's simulation in the list", lambda: browser.find_elements(
                 By.CSS_SELECTOR, f'#peers tbody tr[data-sim="{remote}"]'))
-            cells = [td.text for td in row[0].find_elements(By.TAG_NAME, "td")]
+            cells = until("the peer's row read", lambda: [td.text for td in browser.find_element(
+                By.CSS_SELECTOR, f'#peers tbody tr[data-sim="{remote}"]').find_elements(By.TAG_NAME, "td")])
             assert cells[1:3] == ["paper-case-2", "peer"], cells
-            browser.find_element(By.CSS_SELECTOR, f'#peers input[data-sim="{remote}"]').click()
+            click(browser, f'#peers input[data-sim="{remote}"]')
             until("the peer's robot drawn", lambda: (lambda v: v if v and v[0] > 20 and v[1] > 50 else None)(
                 browser.execute_script(COUNT_COLOURS, f"top-{remote}")))
             pause = browser.find_element(By.CSS_SELECTOR, f'article[data-sim="{remote}"] button[data-action="pause"]')
@@ -152,6 +167,74 @@ def test_the_page_shows_steers_and_creates_simulations(tmp_path, browser):
             peer.stop(15)
 
         # No script errors on the page.
+        severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert not severe, severe
+    finally:
+        server.stop(15)
+
+
+def post(server: Server, path: str, body: dict | None = None) -> dict:
+    data = json.dumps(body).encode() if body is not None else None
+    headers = {"content-type": "application/json"} if body is not None else {}
+    req = urllib.request.Request(server.http + path, data=data, headers=headers, method="POST")
+    with urllib.request.urlopen(req, timeout=10) as r:
+        return json.load(r)
+
+
+def drawn(browser, sim: str):
+    """The robot's orange and blue pixels on the view of `sim`, once there are enough."""
+    v = browser.execute_script(COUNT_COLOURS, f"top-{sim}")
+    return v if v and v[0] > 20 and v[1] > 50 else None
+
+
+def test_a_link_opens_the_page_watching_its_simulations_and_replays(tmp_path, browser):
+    """Issue 22: `/#watch=ID[,ID2]` on a fresh page (no earlier watch in its storage) watches
+    those simulations and replays without a click, shows an unknown id as not found, and the
+    hash follows ticks, unticks and a new hash."""
+    from selenium.webdriver.common.by import By
+
+    server = Server(tmp_path, ("--demo",))
+    try:
+        listed = {s["name"]: s["id"] for s in rest(server, "/v1/sims")["sims"]}
+        case1, case2 = listed["paper-case-1"], listed["paper-case-2"]
+        # A replay to link to: two seconds of paper case 2, replayed in a loop.
+        rec = post(server, f"/v1/sims/{case2}/recording/start")["recording"]
+        time.sleep(2.0)
+        post(server, f"/v1/sims/{case2}/recording/stop")
+        replay = post(server, "/v1/replays", {"recording": rec, "loop": True})["id"]
+
+        browser.get(f"{server.http}/#watch={case1},{replay},nobody-7")
+        until("the linked simulation drawn", lambda: drawn(browser, case1))
+        until("the linked replay drawn", lambda: drawn(browser, replay))
+        missing = browser.find_element(By.CSS_SELECTOR, 'article[data-sim="nobody-7"] .status')
+        until("the unknown id shown as not found", lambda: missing.text == "not found")
+        # Only what the link names is watched, and its boxes are ticked.
+        views = {a.get_attribute("data-sim") for a in browser.find_elements(By.CSS_SELECTOR, "article.view")}
+        assert views == {case1, replay, "nobody-7"}, views
+        until("the ticked boxes", lambda: browser.find_element(By.CSS_SELECTOR, f'#sims input[data-sim="{case1}"]')
+              .is_selected() and browser.find_element(By.CSS_SELECTOR, f'#replays input[data-sim="{replay}"]').is_selected())
+
+        def watched():
+            h = browser.execute_script("return location.hash")
+            return h.removeprefix("#watch=").split(",") if h.startswith("#watch=") else []
+
+        # The hash follows a tick and an untick.
+        click(browser, f'#sims input[data-sim="{case2}"]')
+        until("the ticked one in the hash", lambda: case2 in watched())
+        assert set(watched()) == {case1, replay, "nobody-7", case2}, watched()
+        click(browser, f'#sims input[data-sim="{case1}"]')
+        until("the unticked one out of the hash", lambda: case1 not in watched())
+        assert not browser.find_elements(By.CSS_SELECTOR, f'article[data-sim="{case1}"]')
+        # A new hash (another link followed, or the address edited) is followed.
+        browser.execute_script("location.hash = arguments[0]", f"#watch={case1}")
+        until("the new hash's simulation drawn", lambda: drawn(browser, case1))
+        until("only it watched", lambda: {a.get_attribute("data-sim") for a in browser.find_elements(
+            By.CSS_SELECTOR, "article.view")} == {case1})
+        assert watched() == [case1]
+        # Unticking the last one leaves a plain address.
+        click(browser, f'#sims input[data-sim="{case1}"]')
+        until("no hash", lambda: browser.execute_script("return location.hash") == "")
+
         severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert not severe, severe
     finally:
