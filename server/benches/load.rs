@@ -4,6 +4,11 @@
 //! time over the measured window (time the hypervisor took the CPUs away) and the mean
 //! utilisation of usmd's scheduler workers (from its /metrics).
 //!
+//! When usmd's admission refuses a simulation (429: its workers are as busy as
+//! --max-worker-utilisation allows), creation stops there: the run says how many were
+//! admitted, the load usmd measured (its workers' utilisation, the running load in cores) and
+//! the reason the 429 gave, measures the admitted ones, and the next N follows.
+//!
 //! cargo bench -p usm-server --bench load            (N = 10, 100, 200, ..., 600)
 //! USM_BENCH_SIMS=500 cargo bench -p usm-server --bench load
 //! USM_BENCH_SUBSCRIBE=0 ...: nobody subscribes to the states (they are still published),
@@ -121,8 +126,56 @@ fn steal_seconds() -> f64 {
     cpu.split_whitespace().nth(8).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0) / 100.0
 }
 
+/// Where admission stopped the creation of a run's simulations: the first refused one, the
+/// load usmd measured then, and the reason its 429 gave.
+struct Refusal {
+    /// The number of the refused simulation (1-based): `at - 1` were admitted.
+    at: usize,
+    /// Each scheduler worker's busy fraction over the last second (`usm_worker_utilisation`,
+    /// what admission compares with --max-worker-utilisation), or the rate of its busy
+    /// counter over a second for a usmd without that gauge.
+    utilisation: Vec<f64>,
+    /// The running realtime simulations' estimated cores (`usm_load_cores`, --max-load).
+    load_cores: Option<f64>,
+    /// The 429's `detail`, and its `limit` when it names one.
+    reason: String,
+}
+
+/// A gauge's values in Prometheus text, in the order listed.
+fn gauge(text: &str, name: &str) -> Vec<f64> {
+    text.lines()
+        .filter(|l| l.strip_prefix(name).is_some_and(|rest| rest.starts_with(['{', ' '])))
+        .filter_map(|l| l.rsplit_once(' ').and_then(|(_, v)| v.parse().ok()))
+        .collect()
+}
+
+impl Refusal {
+    fn read(agent: &ureq::Agent, base: &str, at: usize, body: &str) -> Self {
+        let metrics = || agent.get(format!("{base}/metrics")).call().unwrap().body_mut().read_to_string().unwrap();
+        let text = metrics();
+        let mut utilisation = gauge(&text, "usm_worker_utilisation");
+        if utilisation.is_empty() {
+            let busy0 = gauge(&text, "usm_worker_busy_seconds_total");
+            let t0 = Instant::now();
+            std::thread::sleep(Duration::from_secs(1));
+            let busy1 = gauge(&metrics(), "usm_worker_busy_seconds_total");
+            let dt = t0.elapsed().as_secs_f64();
+            utilisation = busy1.iter().zip(&busy0).map(|(b1, b0)| (b1 - b0) / dt).collect();
+        }
+        let problem: serde_json::Value = serde_json::from_str(body).unwrap_or_default();
+        let mut reason = problem["detail"].as_str().unwrap_or(body).to_owned();
+        if let Some(limit) = problem["limit"].as_str() {
+            reason = format!("{reason} (limit {limit})");
+        }
+        Self { at, utilisation, load_cores: gauge(&text, "usm_load_cores").first().copied(), reason }
+    }
+}
+
 struct Figures {
+    /// Simulations admitted and measured, of `asked`.
     sims: usize,
+    asked: usize,
+    refusal: Option<Refusal>,
     state_rate: f64,
     min_recent_rtf: f64,
     min_rtf: f64,
@@ -212,10 +265,24 @@ fn run(n: usize, subscribe: bool) -> Figures {
     let scenario = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/paper-case-1.json"))
         .unwrap()
         .replacen("\"duration\"", "\"at_duration\": \"continue\", \"duration\"", 1);
-    for _ in 0..n {
-        let r =
+    // Admission may refuse before n (429: the server is full, by its measured utilisation or
+    // load budget): that is the server doing its job, so creation stops at the first refusal,
+    // says where and why, and what was admitted is measured. Any other answer is a failure.
+    let mut admitted = 0;
+    let mut refusal = None;
+    for i in 1..=n {
+        let mut r =
             agent.post(format!("{base}/v1/sims")).header("content-type", "application/json").send(&scenario).unwrap();
-        assert_eq!(r.status().as_u16(), 201);
+        let status = r.status().as_u16();
+        let body = r.body_mut().read_to_string().unwrap_or_default();
+        match status {
+            201 => admitted += 1,
+            429 => {
+                refusal = Some(Refusal::read(&agent, &base, i, &body));
+                break;
+            }
+            _ => panic!("creating simulation {i} of {n}: {status} {body}"),
+        }
     }
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"client\"").unwrap();
@@ -356,7 +423,9 @@ fn run(n: usize, subscribe: bool) -> Figures {
         );
     }
     Figures {
-        sims: n,
+        sims: admitted,
+        asked: n,
+        refusal,
         state_rate: received as f64 / wall,
         min_recent_rtf: recent.iter().copied().fold(f64::INFINITY, f64::min),
         min_rtf: rtfs.iter().copied().fold(f64::INFINITY, f64::min),
@@ -422,5 +491,17 @@ fn main() {
             f.p50_us,
             f.p99_us
         );
+        if let Some(r) = &f.refusal {
+            let busy: Vec<String> = r.utilisation.iter().map(|u| format!("{:.0} %", 100.0 * u)).collect();
+            println!(
+                "       admission refused simulation {} of {}: {} admitted (measured above); workers busy {} (last second), running realtime load {} cores; 429: {}",
+                r.at,
+                f.asked,
+                f.sims,
+                busy.join(", "),
+                r.load_cores.map_or("n/a".to_owned(), |c| format!("{c:.2}")),
+                r.reason
+            );
+        }
     }
 }

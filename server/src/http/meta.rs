@@ -32,6 +32,7 @@ pub(super) async fn metrics(State(st): State<ApiState>) -> Response {
         late_steps: u64,
         commands_rejected: u64,
         sim_time_s: f64,
+        load_cores: f64,
     }
     type Series = (&'static str, &'static str, &'static str, fn(&Row) -> String);
     let rows: Vec<Row> = reg
@@ -48,6 +49,7 @@ pub(super) async fn metrics(State(st): State<ApiState>) -> Response {
                 late_steps: h.late_steps,
                 commands_rejected: h.commands_rejected,
                 sim_time_s: h.sim().time_s(),
+                load_cores: h.load_cores(),
             })
         })
         .collect();
@@ -79,6 +81,21 @@ pub(super) async fn metrics(State(st): State<ApiState>) -> Response {
     for (i, w) in workers.iter().enumerate() {
         let _ = writeln!(out, "usm_worker_busy_seconds_total{{worker=\"{i}\"}} {}", w.busy_ns as f64 * 1e-9);
     }
+    // Admission's own figures, so that a refused client (or a bench) sees what it was
+    // measured against: the workers' busy fraction over the last second and the estimated
+    // cores of the running realtime simulations (--max-worker-utilisation, --max-load).
+    let _ = writeln!(
+        out,
+        "# HELP usm_worker_utilisation A scheduler worker's busy fraction over the last second, as admission measures it (--max-worker-utilisation).\n# TYPE usm_worker_utilisation gauge"
+    );
+    for (i, u) in reg.worker_utilisation().iter().enumerate() {
+        let _ = writeln!(out, "usm_worker_utilisation{{worker=\"{i}\"}} {u}");
+    }
+    let _ = writeln!(
+        out,
+        "# HELP usm_load_cores Estimated cores taken by the running realtime simulations, as admission sums them (--max-load).\n# TYPE usm_load_cores gauge\nusm_load_cores {}",
+        rows.iter().fold(0.0, |sum, r| sum + r.load_cores)
+    );
     let _ = writeln!(
         out,
         "# HELP usm_worker_sims Simulations in a scheduler worker's queue (paused ones are in none).\n# TYPE usm_worker_sims gauge"

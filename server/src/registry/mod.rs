@@ -220,6 +220,12 @@ impl Registry {
         self.scheduler.stats()
     }
 
+    /// Each scheduler worker's busy fraction over the last second: what admission compares
+    /// with `--max-worker-utilisation`.
+    pub fn worker_utilisation(&self) -> Vec<f64> {
+        self.scheduler.utilisation()
+    }
+
     /// A view of every replay.
     pub fn replay_views<T>(&self, view: impl Fn(&crate::replay::Replay) -> T) -> Vec<T> {
         self.replays.lock().values().map(view).collect()

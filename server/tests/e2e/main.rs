@@ -571,7 +571,12 @@ fn metrics_report_every_simulation_and_the_workers() {
     assert!(busy > 0.0 && busy < uptime, "workers busy {busy} s in {uptime} s");
     for w in workers {
         assert!(get(&format!("usm_worker_stuck_seconds{{worker=\"{w}\"}}")) < 0.5, "worker {w} stuck");
+        // Admission's own measure (issue 22: what a refused client, or the load bench, reads).
+        let u = get(&format!("usm_worker_utilisation{{worker=\"{w}\"}}"));
+        assert!((0.0..1.0).contains(&u), "worker {w} utilisation {u}");
     }
+    // The running (realtime) one counts in the load, by its admission estimate.
+    assert!(get("usm_load_cores") > 0.0);
 }
 
 /// Zenoh's LowLatency transport (`server/zenoh-lowlatency.example.json5`) writes each put from
