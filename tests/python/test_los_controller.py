@@ -5,6 +5,7 @@ import json
 import time
 
 from usm_client import Client
+from usm_client.errors import ClientError
 from harness import ROOT, Server
 
 
@@ -21,14 +22,26 @@ def test_numpy_stack_in_lockstep_matches_the_server_side_run(tmp_path):
             time.sleep(0.3)
             steps = 400
             ours = los.run(c, direct, steps)
-            with c.states(reference, timeout=10) as stream:
-                time.sleep(0.3)  # a subscription takes a moment to reach the server
-                c.step(reference, steps)
-                theirs = {}
-                while len(theirs) < steps:
-                    s = next(stream)
-                    if s.step >= 1:
-                        theirs[s.step] = s
+            # A subscription takes a moment to reach the server; on a loaded machine more
+            # than any fixed wait: a run whose first states went out before it did is reset
+            # and stepped again on a new subscription.
+            theirs = {}
+            for attempt in range(5):
+                with c.states(reference, timeout=5) as stream:
+                    time.sleep(0.3 * (attempt + 1))
+                    c.step(reference, steps)
+                    theirs = {}
+                    try:
+                        while len(theirs) < steps:
+                            s = next(stream)
+                            if s.step >= 1:
+                                theirs[s.step] = s
+                    except ClientError:
+                        pass
+                if len(theirs) == steps:
+                    break
+                c.reset(reference)
+            assert len(theirs) == steps, f"{len(theirs)} of {steps} reference states received"
             worst = 0.0
             for s in ours:
                 r = theirs[s.step]
