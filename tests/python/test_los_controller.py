@@ -40,6 +40,7 @@ def test_numpy_stack_in_lockstep_matches_the_server_side_run(tmp_path):
                         pass
                 if len(theirs) == steps:
                     break
+                print(f"attempt {attempt}: {len(theirs)} of {steps} reference states; reset")
                 c.reset(reference)
             assert len(theirs) == steps, f"{len(theirs)} of {steps} reference states received"
             worst = 0.0
