@@ -34,6 +34,10 @@
 //! real-time setting; needs root); `off` measures the machine's stock idle behaviour.
 //!
 //! Everything runs on 127.0.0.1 with ports chosen here; every loop is bounded in time.
+//!
+//! Run by `cargo test` (without `--bench`), it is a smoke test of the refusal path against a
+//! real usmd: 2 then 6 simulations with `--max-sims 4` and a 1 s window; the second must stop
+//! at simulation 5 with 4 admitted and measured (it once panicked on the 429).
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::print_stdout)]
 
@@ -192,6 +196,9 @@ struct Figures {
 
 /// How long the figures are measured, after the warm-up (USM_BENCH_SECONDS, default 10).
 fn measured_window() -> Duration {
+    if smoke() {
+        return Duration::from_secs(1);
+    }
     let s = std::env::var("USM_BENCH_SECONDS").ok().and_then(|v| v.parse::<f64>().ok()).unwrap_or(10.0);
     Duration::from_secs_f64(s.clamp(1.0, 3600.0))
 }
@@ -203,6 +210,9 @@ fn freeze_ms() -> Option<u64> {
 
 /// usmd's `--cpu-latency-us` for this run, None for `off`.
 fn cpu_latency_us() -> Option<String> {
+    if smoke() {
+        return None;
+    }
     match std::env::var("USM_BENCH_CPU_LATENCY_US") {
         Ok(v) if v == "off" => None,
         Ok(v) => Some(v),
@@ -236,7 +246,7 @@ fn run(n: usize, subscribe: bool) -> Figures {
         std::env::var("USM_BENCH_ZENOH_CONFIG").ok().or_else(|| written.as_ref().map(|p| p.display().to_string()));
     let mut child = Command::new(usmd)
         .args(["serve", "--http", &format!("127.0.0.1:{http_port}"), "--zenoh-listen", &zenoh, "--server-id", "bench"])
-        .args(["--max-sims", "5000"])
+        .args(["--max-sims", if smoke() { "4" } else { "5000" }])
         .args(zenoh_config.map(|f| vec!["--zenoh-config".to_string(), f]).unwrap_or_default())
         .args(cpu_latency_us().map(|us| vec!["--cpu-latency-us".to_string(), us]).unwrap_or_default())
         .env("RUST_LOG", "warn")
@@ -440,12 +450,19 @@ fn run(n: usize, subscribe: bool) -> Figures {
     }
 }
 
+/// Run by `cargo test` (no `--bench` argument): the smoke test of the refusal path.
+fn smoke() -> bool {
+    static SMOKE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *SMOKE.get_or_init(|| !std::env::args().any(|a| a == "--bench"))
+}
+
 fn main() {
     // The subscriber here is set up as usm-client recommends (usmd does the same for
     // itself); ZENOH_RUNTIME='()' in the environment measures Zenoh's default runtimes.
     usm_proto::runtime::use_recommended_zenoh_runtime();
-    // `cargo bench` passes --bench; ignore arguments.
+    // `cargo bench` passes --bench; `cargo test` nothing (the smoke test).
     let counts: Vec<usize> = match std::env::var("USM_BENCH_SIMS") {
+        _ if smoke() => vec![2, 6],
         Ok(v) => v.split(',').filter_map(|x| x.trim().parse().ok()).collect(),
         Err(_) => vec![10, 100, 200, 300, 400, 500, 600],
     };
@@ -473,6 +490,7 @@ fn main() {
         "p50 us",
         "p99 us"
     );
+    let mut rows = Vec::new();
     for n in counts {
         let f = run(n, subscribe);
         println!(
@@ -503,5 +521,11 @@ fn main() {
                 r.reason
             );
         }
+        rows.push((f.asked, f.sims, f.refusal.as_ref().map(|r| r.at)));
+    }
+    if smoke() {
+        // 2 of 2 admitted; of 6, simulation 5 refused (the 429 of --max-sims 4) and 4 measured.
+        assert_eq!(rows, [(2, 2, None), (6, 4, Some(5))], "(asked, admitted and measured, refused at)");
+        println!("load bench smoke: 1 passed, 0 failed");
     }
 }

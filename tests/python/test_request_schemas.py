@@ -34,6 +34,9 @@ INVALID = [
     ({"action": "rate"}, "rate"),
     ({"action": "seek"}, "time_s"),
     ({"action": "seek", "time_s": None}, "time_s"),
+    # Another action's field as null: refused by the schema, so by the server too.
+    ({"action": "pause", "time_s": None}, "time_s"),
+    ({"action": "resume", "rate": None}, "rate"),
     ({"action": "pause", "rate": 2}, "rate"),
     ({"action": "rate", "rate": 2, "time_s": 1}, "time_s"),
     ({"action": "resume", "time_s": 3}, "time_s"),

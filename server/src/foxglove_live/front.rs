@@ -449,14 +449,16 @@ impl Down {
     /// dropped itself); a control message goes when it fits, or alone into an empty backlog
     /// (the advertisement of 100 channels, schemas included, is about 1 MB).
     fn push(&mut self, frame: &[u8], droppable: bool) -> bool {
-        // A control message into an empty backlog goes whatever its size.
-        let alone = self.items.is_empty() && !droppable;
-        if !self.make_room(frame.len()) && !alone {
+        if !self.make_room(frame.len()) {
             if droppable {
                 self.dropped += 1;
                 return true;
             }
-            return false;
+            // A control message into an empty backlog goes whatever its size (judged after
+            // making room: dropping every data message may have emptied it).
+            if !self.items.is_empty() {
+                return false;
+            }
         }
         // Grown by hand: a ring that doubled past the budget would hold twice its bytes.
         let want = self.bytes.len() + frame.len();
@@ -575,6 +577,13 @@ async fn downstream(
             }
             () = tokio::time::sleep_until(progress + stall), if waiting => return Closed::Stalled,
             () = tokio::time::sleep_until(handshake_by), if down.in_head => return Closed::HandshakeTimeout,
+            // Blocked with nothing to write cannot stay so (push queues a control message into
+            // an empty backlog): take it again rather than wait on nothing.
+            else => {
+                if let Err(why) = down.unblock() {
+                    return why;
+                }
+            }
         }
     }
 }
@@ -654,6 +663,25 @@ mod tests {
         }
         assert!(!d.blocked);
         assert!(d.partial.is_empty());
+    }
+
+    #[test]
+    fn a_control_message_larger_than_the_backlog_goes_alone_once_data_made_room() {
+        // Only data waiting, then a control message larger than the whole backlog: the data
+        // is dropped and the control message goes alone (it once left the relay blocked with
+        // nothing to write, every branch of its select disabled: a panic).
+        let mut d = Down::new(1000);
+        d.take(b"HTTP/1.1 101 Switching Protocols\r\n\r\n").unwrap();
+        while let Some(n) = d.next().map(<[u8]>::len) {
+            d.wrote(n);
+        }
+        for _ in 0..5 {
+            d.take(&data(100)).unwrap();
+        }
+        let big = frame(1, &vec![b'x'; 1500]);
+        d.take(&big).unwrap();
+        assert!(!d.blocked, "blocked with only droppable data before it");
+        assert_eq!(item(&d, 0), big);
     }
 
     #[test]

@@ -36,11 +36,13 @@ use axum::body::{Body, Bytes};
 use axum::extract::{ConnectInfo, Request};
 use axum::http::StatusCode;
 use axum::middleware::Next;
-use axum::response::Response;
+use axum::response::{IntoResponse as _, Response};
 use parking_lot::Mutex;
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::time::{Instant, Sleep};
+
+use super::common::Problem;
 
 /// Most bytes a request's headers may take; a connection past it is closed (hyper's own
 /// limit is about 400 KiB a connection, which times the cap is too much memory to let a
@@ -52,6 +54,8 @@ pub const RESERVED_DESCRIPTORS: u64 = 1024;
 /// The default cap's ceiling: memory, not descriptors, bounds it beyond (about 10 KiB of
 /// buffers for an idle connection, up to [`MAX_HEADER_BYTES`] more for one sending headers).
 pub const MAX_DEFAULT_CONNECTIONS: usize = 16_384;
+
+const NO_BODY: u64 = u64::MAX;
 
 /// The deadlines every connection is held to.
 #[derive(Debug, Clone, Copy)]
@@ -155,8 +159,12 @@ impl Connections {
                     (e.1, e.2) = (since, c.id);
                 }
             }
-            // Most idle places, then the one idle longest.
-            let (_, _, id) = idle.into_values().max_by_key(|&(n, since, _)| (n, std::cmp::Reverse(since)))?;
+            // Most idle places, then the one idle longest; with none idle, the request that has
+            // been receiving its body longest (slow bodies cannot hold every place either).
+            let id = match idle.into_values().max_by_key(|&(n, since, _)| (n, std::cmp::Reverse(since))) {
+                Some((_, _, id)) => id,
+                None => open.values().filter_map(|c| Some((c.receiving_since_ns()?, c.id))).min()?.1,
+            };
             if let Some(victim) = open.remove(&id) {
                 victim.evict();
             }
@@ -169,6 +177,7 @@ impl Connections {
             started: AtomicU64::new(0),
             finished: AtomicU64::new(0),
             upgraded: AtomicBool::new(false),
+            body_since_ns: AtomicU64::new(NO_BODY),
             idle_since_ns: AtomicU64::new(now),
             evicted: AtomicBool::new(false),
             waker: Mutex::new(None),
@@ -194,6 +203,9 @@ pub struct Connection {
     finished: AtomicU64,
     /// Upgraded (a WebSocket): in progress for good.
     upgraded: AtomicBool,
+    /// When its request's body began to be read, while it is being read [ns of the table's
+    /// epoch]; [`NO_BODY`] otherwise.
+    body_since_ns: AtomicU64,
     /// When it last had no request in progress (its accept, or its last response) [ns of
     /// the table's epoch].
     idle_since_ns: AtomicU64,
@@ -204,13 +216,22 @@ pub struct Connection {
 }
 
 impl Connection {
+    /// Inside a request. SeqCst with `evict` and `track_requests`: a request that starts as
+    /// its connection is chosen for eviction sees the eviction, or the evictor sees it.
     fn busy(&self) -> bool {
-        self.upgraded.load(Ordering::Acquire)
-            || self.started.load(Ordering::Acquire) != self.finished.load(Ordering::Acquire)
+        self.upgraded.load(Ordering::SeqCst)
+            || self.started.load(Ordering::SeqCst) != self.finished.load(Ordering::SeqCst)
+    }
+
+    /// Since when its request has been receiving its body, while it is (a slow body holds a
+    /// place; at a full cap with nothing idle, the oldest such is closed for the newcomer).
+    fn receiving_since_ns(&self) -> Option<u64> {
+        let t = self.body_since_ns.load(Ordering::SeqCst);
+        (t != NO_BODY).then_some(t)
     }
 
     fn evict(&self) {
-        self.evicted.store(true, Ordering::Release);
+        self.evicted.store(true, Ordering::SeqCst);
         if let Some(w) = self.waker.lock().take() {
             w.wake();
         }
@@ -349,14 +370,26 @@ impl BoundedStream {
             self.header_bytes = 0;
         }
         match self.header_started {
+            // A new connection's first request: from its accept, whenever its first byte came.
+            _ if finished == 0 => Deadline::Headers(self.accepted + self.policy.header_timeout),
             Some(t) => Deadline::Headers(t + self.policy.header_timeout),
-            None if finished == 0 => Deadline::Headers(self.accepted + self.policy.header_timeout),
             None => Deadline::KeepAlive(self.last_progress + self.policy.idle),
         }
     }
 
     /// Pending: is the deadline in force past? Then the connection fails (and closes).
     fn check<T>(&mut self, cx: &mut Context<'_>) -> Poll<std::io::Result<T>> {
+        // Whatever it waits for (to read or to write), an eviction wakes it.
+        {
+            let mut w = self.conn.waker.lock();
+            if !w.as_ref().is_some_and(|w| w.will_wake(cx.waker())) {
+                *w = Some(cx.waker().clone());
+            }
+        }
+        // Evicted before the waker was in place.
+        if let Some(p) = self.evicted() {
+            return p;
+        }
         let (at, kind) = match self.deadline() {
             Deadline::Headers(at) => (at, 0),
             Deadline::KeepAlive(at) => (at, 1),
@@ -410,6 +443,19 @@ impl AsyncRead for BoundedStream {
         if let Some(p) = self.evicted() {
             return p;
         }
+        // hyper asks for more bytes with no request in progress: its headers are not complete
+        // in what it has (a read may also bring body bytes, so the size is judged here, not
+        // where they are read).
+        if self.header_bytes > MAX_HEADER_BYTES && !self.conn.busy() {
+            let _ = self.deadline();
+            if self.header_bytes > MAX_HEADER_BYTES {
+                self.conn.count(|s| &s.header_timeouts);
+                return Poll::Ready(Err(closed(
+                    std::io::ErrorKind::InvalidData,
+                    format!("request headers larger than {MAX_HEADER_BYTES} bytes: closed"),
+                )));
+            }
+        }
         let before = buf.filled().len();
         match Pin::new(&mut self.stream).poll_read(cx, buf) {
             Poll::Ready(r) => {
@@ -421,29 +467,10 @@ impl AsyncRead for BoundedStream {
                     let _ = self.deadline();
                     self.header_started.get_or_insert(now);
                     self.header_bytes += n;
-                    if self.header_bytes > MAX_HEADER_BYTES {
-                        self.conn.count(|s| &s.header_timeouts);
-                        return Poll::Ready(Err(closed(
-                            std::io::ErrorKind::InvalidData,
-                            format!("request headers larger than {MAX_HEADER_BYTES} bytes: closed"),
-                        )));
-                    }
                 }
                 Poll::Ready(r)
             }
-            Poll::Pending => {
-                {
-                    let mut w = self.conn.waker.lock();
-                    if !w.as_ref().is_some_and(|w| w.will_wake(cx.waker())) {
-                        *w = Some(cx.waker().clone());
-                    }
-                }
-                // Evicted between the first look and the waker's registration.
-                if let Some(p) = self.evicted() {
-                    return p;
-                }
-                self.check(cx)
-            }
+            Poll::Pending => self.check(cx),
         }
     }
 }
@@ -493,8 +520,14 @@ pub async fn track_requests(req: Request, next: Next) -> Response {
     let Some(conn) = req.extensions().get::<ConnectInfo<ConnHandle>>().and_then(|c| c.0 .0.clone()) else {
         return next.run(req).await;
     };
-    conn.started.fetch_add(1, Ordering::AcqRel);
+    conn.started.fetch_add(1, Ordering::SeqCst);
     let guard = InProgress(conn.clone());
+    if conn.evicted.load(Ordering::SeqCst) {
+        // Chosen to make room just as this request came: its answer could not be written,
+        // so it does nothing (a create that the client would never hear of).
+        return Problem::new(StatusCode::SERVICE_UNAVAILABLE, "this connection was closed to admit another: retry")
+            .into_response();
+    }
     let req = match conn.policy() {
         Some(p) if p.min_body_rate > 0.0 => {
             req.map(|b| Body::new(MinRateBody::new(b, p.min_body_rate, p.header_timeout, conn.clone())))
@@ -558,6 +591,11 @@ pub struct MinRateBody {
 impl MinRateBody {
     fn new(inner: Body, min_rate: f64, grace: Duration, conn: Arc<Connection>) -> Self {
         let started = Instant::now();
+        if !http_body::Body::is_end_stream(&inner) {
+            if let Some(all) = conn.all.upgrade() {
+                conn.body_since_ns.store(all.now_ns(), Ordering::SeqCst);
+            }
+        }
         Self { inner, started, received: 0, min_rate, grace, timer: Box::pin(tokio::time::sleep(grace)), conn }
     }
 
@@ -565,6 +603,12 @@ impl MinRateBody {
     fn due(&self) -> Instant {
         let s = (self.received as f64 / self.min_rate).min(1e9);
         self.started + self.grace + Duration::from_secs_f64(s)
+    }
+}
+
+impl Drop for MinRateBody {
+    fn drop(&mut self) {
+        self.conn.body_since_ns.store(NO_BODY, Ordering::SeqCst);
     }
 }
 
@@ -583,7 +627,10 @@ impl http_body::Body for MinRateBody {
                 }
                 Poll::Ready(Some(Ok(frame)))
             }
-            Poll::Ready(other) => Poll::Ready(other),
+            Poll::Ready(other) => {
+                self.conn.body_since_ns.store(NO_BODY, Ordering::SeqCst);
+                Poll::Ready(other)
+            }
             Poll::Pending => {
                 let due = self.due();
                 if self.timer.deadline() != due {
@@ -656,6 +703,23 @@ mod tests {
         drop(InProgress(a.clone()));
         assert!(all.admit(HOST).is_some());
         assert!(a.evicted.load(Ordering::Acquire));
+    }
+
+    #[test]
+    fn at_a_full_cap_with_nothing_idle_the_oldest_body_still_coming_makes_room() {
+        let all = Connections::new(policy(2));
+        let slow = all.admit(HOST).unwrap();
+        let answering = all.admit(HOST).unwrap();
+        for c in [&slow, &answering] {
+            c.started.fetch_add(1, Ordering::SeqCst);
+        }
+        slow.body_since_ns.store(all.now_ns(), Ordering::SeqCst);
+        let newcomer = all.admit(HOST).unwrap();
+        assert!(slow.evicted.load(Ordering::SeqCst) && !answering.evicted.load(Ordering::SeqCst));
+        // No body coming and nothing idle: refused.
+        newcomer.started.fetch_add(1, Ordering::SeqCst);
+        assert!(all.admit(HOST).is_none());
+        assert!(!answering.evicted.load(Ordering::SeqCst) && !newcomer.evicted.load(Ordering::SeqCst));
     }
 
     const HOST: IpAddr = IpAddr::V4(std::net::Ipv4Addr::new(127, 0, 0, 1));

@@ -205,12 +205,18 @@ impl ReplayAction {
 #[serde(deny_unknown_fields)]
 pub struct ReplayControl {
     pub action: ReplayAction,
-    /// Simulated time to seek to [s], for `seek`.
-    #[serde(default)]
-    pub time_s: Option<f64>,
+    /// Simulated time to seek to [s], for `seek` (`Some(None)`: an explicit `null`, which the
+    /// schema does not allow either).
+    #[serde(default, deserialize_with = "present")]
+    pub time_s: Option<Option<f64>>,
     /// Speed relative to the recording, for `rate` (0.001 to 10000).
-    #[serde(default)]
-    pub rate: Option<f64>,
+    #[serde(default, deserialize_with = "present")]
+    pub rate: Option<Option<f64>>,
+}
+
+/// A field that is there, as opposed to missing (`null` is there, and refused).
+fn present<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<Option<f64>>, D::Error> {
+    Option::<f64>::deserialize(d).map(Some)
 }
 
 impl ReplayControl {
@@ -225,7 +231,10 @@ impl ReplayControl {
         let own = self.action.field();
         for (field, value) in [(TIME_S, self.time_s), (RATE, self.rate)] {
             let name = field.name;
-            match (own == Some(field), value) {
+            if value == Some(None) {
+                return Err(refuse(name, format!("{name}: must be a number, not null")));
+            }
+            match (own == Some(field), value.flatten()) {
                 (true, None) => return Err(refuse(name, format!("{name}: missing ({action} needs it)"))),
                 (true, Some(x)) => usm_core::scenario::in_range(name, x, field.min, field.max)
                     .map_err(|e| refuse(name, e.to_string()))?,
@@ -246,8 +255,8 @@ impl ReplayControl {
         };
         Ok(ControlRequest {
             action: action as i32,
-            seek_time_s: self.time_s.unwrap_or(0.0),
-            real_time_factor: self.rate.unwrap_or(0.0),
+            seek_time_s: self.time_s.flatten().unwrap_or(0.0),
+            real_time_factor: self.rate.flatten().unwrap_or(0.0),
             ..Default::default()
         })
     }

@@ -34,6 +34,8 @@ struct Flood {
     stop: Arc<AtomicBool>,
     /// Connections the server closed (and were opened again).
     closed: Arc<AtomicU64>,
+    /// Of those, the tricklers'.
+    tricklers_closed: Arc<AtomicU64>,
     /// Connections open now.
     open: Arc<AtomicU64>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -44,7 +46,9 @@ impl Flood {
     fn start(addr: &str, from: [u8; 4], half_open: usize, tricklers: usize) -> Self {
         let (stop, closed, open) =
             (Arc::new(AtomicBool::new(false)), Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
-        let (s, c, o, addr) = (stop.clone(), closed.clone(), open.clone(), addr.to_owned());
+        let tricklers_closed = Arc::new(AtomicU64::new(0));
+        let (s, c, o, tc, addr) =
+            (stop.clone(), closed.clone(), open.clone(), tricklers_closed.clone(), addr.to_owned());
         let thread = std::thread::spawn(move || {
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
             let from = std::net::SocketAddr::from((from, 0));
@@ -93,6 +97,9 @@ impl Flood {
                     if !alive {
                         if sock.is_some() {
                             c.fetch_add(1, Ordering::Relaxed);
+                            if *trickler {
+                                tc.fetch_add(1, Ordering::Relaxed);
+                            }
                         }
                         *sock = connect(&addr);
                     }
@@ -102,7 +109,7 @@ impl Flood {
                 std::thread::sleep(Duration::from_millis(100));
             }
         });
-        Self { stop, closed, open, thread: Some(thread) }
+        Self { stop, closed, tricklers_closed, open, thread: Some(thread) }
     }
 
     fn wait_open(&self, n: u64, within: Duration) {
@@ -244,7 +251,10 @@ fn a_slowloris_flood_leaves_every_other_client_answered_within_a_second() {
     // Longer than the header deadline (5 s): the flood's connections are cut and come back.
     let (p, flood, peak_rss, peak_fds) = under_flood(&server, [127, 0, 0, 1], 2000, 100, Duration::from_secs(12));
     let closed = flood.closed.load(Ordering::Relaxed);
+    let tricklers_closed = flood.tricklers_closed.load(Ordering::Relaxed);
     flood.stop();
+    // Each trickler sent a byte a second for 12 s: a deadline reset by bytes never cuts one.
+    assert!(tricklers_closed >= 100, "the header deadline cut only {tricklers_closed} of 100 tricklers in 12 s");
     assert_answered_in_time(&p, "2,000 half-open + 100 trickling");
     assert!(closed >= 2000, "the header deadline cut only {closed} of the flood's connections in 12 s");
     assert!(peak_fds >= 2000, "the flood's connections were not accepted ({peak_fds} descriptors): nothing was tested");
