@@ -42,8 +42,6 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::time::{Instant, Sleep};
 
-use super::common::Problem;
-
 /// Most bytes a request's headers may take; a connection past it is closed (hyper's own
 /// limit is about 400 KiB a connection, which times the cap is too much memory to let a
 /// client hold).
@@ -525,7 +523,13 @@ pub async fn track_requests(req: Request, next: Next) -> Response {
     if conn.evicted.load(Ordering::SeqCst) {
         // Chosen to make room just as this request came: its answer could not be written,
         // so it does nothing (a create that the client would never hear of).
-        return Problem::new(StatusCode::SERVICE_UNAVAILABLE, "this connection was closed to admit another: retry")
+        // (Problem details written here: `common` uses this module, not the other way.)
+        let body = r#"{"type":"about:blank","title":"Service Unavailable","status":503,"detail":"this connection was closed to admit another: retry"}"#;
+        return (
+            StatusCode::SERVICE_UNAVAILABLE,
+            [(axum::http::header::CONTENT_TYPE, "application/problem+json")],
+            body,
+        )
             .into_response();
     }
     let req = match conn.policy() {
