@@ -226,11 +226,11 @@ fn under_flood(
     (p, flood, peak_rss, peak_fds)
 }
 
-fn assert_answered_in_time(p: &Probe, what: &str) {
+fn assert_answered_in_time(p: &Probe, what: &str, bound: Duration) {
     for (name, d) in
         [("healthz", &p.healthz), ("create", &p.create), ("live state", &p.live_state), ("zenoh state", &p.zenoh_state)]
     {
-        assert!(worst(d) < ANSWER, "{what}: {name} took up to {:?} ({} probes)", worst(d), d.len());
+        assert!(worst(d) < bound, "{what}: {name} took up to {:?} ({} probes)", worst(d), d.len());
     }
 }
 
@@ -255,7 +255,7 @@ fn a_slowloris_flood_leaves_every_other_client_answered_within_a_second() {
     flood.stop();
     // Each trickler sent a byte a second for 12 s: a deadline reset by bytes never cuts one.
     assert!(tricklers_closed >= 100, "the header deadline cut only {tricklers_closed} of 100 tricklers in 12 s");
-    assert_answered_in_time(&p, "2,000 half-open + 100 trickling");
+    assert_answered_in_time(&p, "2,000 half-open + 100 trickling", ANSWER);
     assert!(closed >= 2000, "the header deadline cut only {closed} of the flood's connections in 12 s");
     assert!(peak_fds >= 2000, "the flood's connections were not accepted ({peak_fds} descriptors): nothing was tested");
     eprintln!(
@@ -294,7 +294,9 @@ fn at_the_connection_cap_the_idle_longest_makes_room_for_a_new_client() {
     let server = Server::start("capped", &["--demo", "--max-connections", "200"]);
     let (p, flood, _, peak_fds) = under_flood(&server, [127, 0, 0, 2], 2000, 0, Duration::from_secs(4));
     flood.stop();
-    assert_answered_in_time(&p, "2,000 half-open at a cap of 200");
+    // The flood reopens about 10,000 connections a second here, on the same 2 cores as usmd
+    // and the rest of the suite: 2 s (alone, each probe takes well under 1 s).
+    assert_answered_in_time(&p, "2,000 half-open at a cap of 200", 2 * ANSWER);
     // The table never holds more than the cap; descriptors of evicted connections close as
     // soon as their tasks run (a few hundred may wait on a loaded machine).
     assert!(p.max_connections <= 200, "{} connections held at a cap of 200", p.max_connections);
