@@ -171,7 +171,7 @@ impl Connections {
         let now = self.now_ns();
         let c = Arc::new(Connection {
             id: self.next_id.fetch_add(1, Ordering::Relaxed),
-            peer,
+            peer: host_of(peer),
             started: AtomicU64::new(0),
             finished: AtomicU64::new(0),
             upgraded: AtomicBool::new(false),
@@ -191,10 +191,23 @@ impl Connections {
     }
 }
 
+/// The unit the cap's fairness counts by: an IPv4 address, or an IPv6 address's /64 (a host
+/// is usually given a whole /64, so one attacker could otherwise be many addresses).
+fn host_of(peer: IpAddr) -> IpAddr {
+    match peer {
+        IpAddr::V4(_) => peer,
+        IpAddr::V6(a) => match a.to_ipv4_mapped() {
+            Some(v4) => IpAddr::V4(v4),
+            None => IpAddr::V6(std::net::Ipv6Addr::from(a.to_bits() & !((1u128 << 64) - 1))),
+        },
+    }
+}
+
 /// One connection as the cap and the request tracking see it.
 #[derive(Debug)]
 pub struct Connection {
     id: u64,
+    /// Its peer's host: the address, an IPv6 one as its /64 (one host's usual share).
     peer: IpAddr,
     /// Requests whose headers hyper handed over, and those whose response body was handed back.
     started: AtomicU64,
@@ -724,6 +737,17 @@ mod tests {
         newcomer.started.fetch_add(1, Ordering::SeqCst);
         assert!(all.admit(HOST).is_none());
         assert!(!answering.evicted.load(Ordering::SeqCst) && !newcomer.evicted.load(Ordering::SeqCst));
+    }
+
+    #[test]
+    fn an_ipv6_host_counts_as_its_64() {
+        let a: IpAddr = "2001:db8:1:2::1".parse().unwrap();
+        let b: IpAddr = "2001:db8:1:2:ffff::9".parse().unwrap();
+        let c: IpAddr = "2001:db8:1:3::1".parse().unwrap();
+        assert_eq!(host_of(a), host_of(b));
+        assert_ne!(host_of(a), host_of(c));
+        assert_eq!(host_of("::ffff:127.0.0.2".parse().unwrap()), "127.0.0.2".parse::<IpAddr>().unwrap());
+        assert_eq!(host_of(HOST), HOST);
     }
 
     const HOST: IpAddr = IpAddr::V4(std::net::Ipv4Addr::new(127, 0, 0, 1));
