@@ -166,16 +166,13 @@ pub async fn run(
 fn http_connections(limits: &crate::config::Limits) -> Arc<crate::http::listener::Connections> {
     use crate::http::listener::{default_max_connections, raise_descriptor_limit, Connections, Policy};
     let descriptors = raise_descriptor_limit();
-    let max_connections =
-        limits.max_connections.unwrap_or_else(|| default_max_connections(descriptors.unwrap_or(1024)));
-    if let Some(d) = descriptors {
-        if u64::try_from(max_connections).unwrap_or(u64::MAX) > d {
-            tracing::warn!(
-                "max_connections {max_connections} is above the descriptor limit {d}: accepts will fail first"
-            );
-        }
+    let max_connections = limits.max_connections.unwrap_or_else(|| default_max_connections(descriptors));
+    if u64::try_from(max_connections).unwrap_or(u64::MAX) > descriptors {
+        tracing::warn!(
+            "max_connections {max_connections} is above the descriptor limit {descriptors}: accepts will fail first"
+        );
     }
-    tracing::info!(max_connections, descriptors = ?descriptors, "HTTP connections");
+    tracing::info!(max_connections, descriptors, "HTTP connections");
     Connections::new(Policy {
         max_connections,
         header_timeout: crate::hosting::seconds(limits.http_header_timeout_s).max(Duration::from_millis(100)),

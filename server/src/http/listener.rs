@@ -76,8 +76,8 @@ pub fn default_max_connections(descriptor_limit: u64) -> usize {
 }
 
 /// Raise the soft descriptor limit to the hard one, as servers do (the soft one is often
-/// 1024), and return the limit in force afterwards (`None` where it cannot be read).
-pub fn raise_descriptor_limit() -> Option<u64> {
+/// 1024), and return the limit in force afterwards (`u64::MAX`: unlimited).
+pub fn raise_descriptor_limit() -> u64 {
     use rustix::process::{getrlimit, setrlimit, Resource};
     let mut limit = getrlimit(Resource::Nofile);
     if limit.current != limit.maximum {
@@ -87,7 +87,7 @@ pub fn raise_descriptor_limit() -> Option<u64> {
         }
     }
     // None is "unlimited".
-    Some(getrlimit(Resource::Nofile).current.unwrap_or(u64::MAX))
+    getrlimit(Resource::Nofile).current.unwrap_or(u64::MAX)
 }
 
 /// Counters of what the bounds did, for `/metrics`.

@@ -1,6 +1,8 @@
 //! What is not a resource: `/healthz`, `/metrics` (Prometheus text) and the answers to an
 //! unknown path or method.
 
+use std::sync::atomic::Ordering::Relaxed;
+
 use axum::extract::State;
 use axum::http::{header, Method, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -110,6 +112,7 @@ pub(super) async fn metrics(State(st): State<ApiState>) -> Response {
     for (i, w) in workers.iter().enumerate() {
         let _ = writeln!(out, "usm_worker_stuck_seconds{{worker=\"{i}\"}} {}", w.stuck.as_secs_f64());
     }
+    let http = &st.connections.stats;
     for (name, help, value) in [
         (
             "usm_sim_panics_total",
@@ -131,6 +134,32 @@ pub(super) async fn metrics(State(st): State<ApiState>) -> Response {
             "Recordings ended by a write error (a full disk, an I/O error).",
             crate::recording::writer::recording_failures(),
         ),
+        ("usm_http_connections_accepted_total", "HTTP connections accepted.", http.accepted.load(Relaxed)),
+        (
+            "usm_http_connections_evicted_total",
+            "HTTP connections closed at the cap to admit a new one (idle ones, else the oldest body still coming).",
+            http.evicted.load(Relaxed),
+        ),
+        (
+            "usm_http_connections_refused_total",
+            "HTTP connections refused (503) at the cap with every connection inside a request.",
+            http.refused.load(Relaxed),
+        ),
+        (
+            "usm_http_header_timeouts_total",
+            "HTTP connections closed for headers not complete in time (or too large).",
+            http.header_timeouts.load(Relaxed),
+        ),
+        (
+            "usm_http_slow_bodies_total",
+            "Request bodies refused (408) for coming slower than the minimum rate.",
+            http.slow_bodies.load(Relaxed),
+        ),
+        (
+            "usm_http_idle_timeouts_total",
+            "HTTP connections closed idle: no next request on a keep-alive, or no progress inside a request.",
+            http.idle_timeouts.load(Relaxed),
+        ),
     ] {
         let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {value}");
     }
@@ -142,38 +171,6 @@ pub(super) async fn metrics(State(st): State<ApiState>) -> Response {
         conns.len(),
         conns.policy.max_connections
     );
-    let s = &conns.stats;
-    for (name, help, value) in [
-        ("usm_http_connections_accepted_total", "HTTP connections accepted.", &s.accepted),
-        (
-            "usm_http_connections_evicted_total",
-            "HTTP connections closed at the cap to admit a new one (they had no request in progress).",
-            &s.evicted,
-        ),
-        (
-            "usm_http_connections_refused_total",
-            "HTTP connections refused (503) at the cap with every connection inside a request.",
-            &s.refused,
-        ),
-        (
-            "usm_http_header_timeouts_total",
-            "HTTP connections closed for headers not complete in time (or too large).",
-            &s.header_timeouts,
-        ),
-        (
-            "usm_http_slow_bodies_total",
-            "Request bodies refused (408) for coming slower than the minimum rate.",
-            &s.slow_bodies,
-        ),
-        (
-            "usm_http_idle_timeouts_total",
-            "HTTP connections closed idle: no next request on a keep-alive, or no progress inside a request.",
-            &s.idle_timeouts,
-        ),
-    ] {
-        let v = value.load(std::sync::atomic::Ordering::Relaxed);
-        let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
-    }
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }
 

@@ -395,7 +395,7 @@ fn with_an_api_token_the_zenoh_side_is_protected_too() {
 /// connections and never finishes its headers held them for ever.
 /// Reads one HTTP/1.1 response (headers and a Content-Length body) from a kept-alive
 /// connection: (status, lower-cased headers), or None when the server closed it.
-fn read_response(s: &mut TcpStream) -> Option<(u16, String)> {
+pub(crate) fn read_response(s: &mut TcpStream) -> Option<(u16, String)> {
     let mut data = Vec::new();
     let mut buf = [0u8; 65536];
     while !data.windows(4).any(|w| w == b"\r\n\r\n") {

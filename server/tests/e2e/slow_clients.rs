@@ -391,10 +391,14 @@ fn slow_headers_and_bodies_are_cut_at_their_deadlines() {
     s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     let get = format!("GET /healthz HTTP/1.1\r\nHost: {addr}\r\n\r\n");
     s.write_all(get.as_bytes()).unwrap();
-    assert_eq!(read_status(&mut s), Some(200));
+    assert_eq!(crate::hostile::read_response(&mut s).map(|(status, _)| status), Some(200));
     std::thread::sleep(Duration::from_millis(1500));
     s.write_all(get.as_bytes()).unwrap();
-    assert_eq!(read_status(&mut s), Some(200), "a keep-alive connection was cut before its idle time");
+    assert_eq!(
+        crate::hostile::read_response(&mut s).map(|(status, _)| status),
+        Some(200),
+        "a keep-alive connection was cut before its idle time"
+    );
     // And after the idle time it is closed.
     let t = Instant::now();
     let mut b = [0u8; 16];
@@ -441,27 +445,4 @@ fn when_every_place_is_inside_a_request_a_new_connection_is_refused_at_once() {
             assert!(t.elapsed() < T);
         }
     }
-}
-
-fn read_status(s: &mut TcpStream) -> Option<u16> {
-    let mut data = Vec::new();
-    let mut b = [0u8; 4096];
-    while !data.windows(4).any(|w| w == b"\r\n\r\n") {
-        match s.read(&mut b) {
-            Ok(0) | Err(_) => return None,
-            Ok(n) => data.extend_from_slice(&b[..n]),
-        }
-    }
-    let text = String::from_utf8_lossy(&data).into_owned();
-    let head = text.split("\r\n\r\n").next()?.to_ascii_lowercase();
-    let len: usize =
-        head.lines().find_map(|l| l.strip_prefix("content-length:").map(|v| v.trim().parse().unwrap())).unwrap_or(0);
-    let mut got = text.split_once("\r\n\r\n").map_or(0, |(_, r)| r.len());
-    while got < len {
-        match s.read(&mut b) {
-            Ok(0) | Err(_) => break,
-            Ok(n) => got += n,
-        }
-    }
-    head.split(' ').nth(1).and_then(|c| c.parse().ok())
 }
